@@ -1,0 +1,1 @@
+"""cai_envs: environments with exact ground-truth influence labels for sb3-cai."""
