@@ -1,0 +1,141 @@
+"""Periodic evaluation counted in training episodes, with the paper's success measure.
+
+The paper evaluates 100 deterministic test episodes every 200 training episodes and counts an episode as a success
+when the ``is_success`` of its *final* step is true (supplementary, Table S3). SB3's ``EvalCallback`` counts calls
+to ``step()`` rather than episodes and averages ``is_success`` over the episode ends it sees, so this module
+provides a small episode-counted evaluator instead.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization
+
+RESULT_FIELDS = ("episode", "timesteps", "success_rate", "mean_return", "wall_time_s")
+
+
+def evaluate_final_success(model: BaseAlgorithm, env: VecEnv, n_episodes: int) -> tuple[float, float]:
+    """Run ``n_episodes`` deterministic episodes; return (final-step success rate, mean extrinsic return).
+
+    :param model: The agent (``predict(deterministic=True)`` is used, so exploration callbacks are bypassed).
+    :param env: The evaluation VecEnv (any number of sub-envs; episodes are counted across them).
+    :param n_episodes: How many episodes to finish.
+    """
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    successes: list[float] = []
+    returns: list[float] = []
+    n_envs = env.num_envs
+    # Ask each sub-env for its share so that the result does not favour short episodes.
+    targets = np.array([(n_episodes + i) // n_envs for i in range(n_envs)], dtype=int)
+    counts = np.zeros(n_envs, dtype=int)
+    current_returns = np.zeros(n_envs)
+    obs = env.reset()
+    while (counts < targets).any():
+        actions, _ = model.predict(obs, deterministic=True)  # type: ignore[arg-type]
+        obs, rewards, dones, infos = env.step(actions)
+        current_returns += rewards
+        for i in range(n_envs):
+            if dones[i]:
+                if counts[i] < targets[i]:
+                    successes.append(float(infos[i].get("is_success", 0.0)))
+                    returns.append(float(current_returns[i]))
+                    counts[i] += 1
+                current_returns[i] = 0.0
+    return float(np.mean(successes)), float(np.mean(returns))
+
+
+class EpisodeEvalCallback(BaseCallback):
+    """Evaluate every ``eval_every`` finished training episodes and append the result to a CSV and a JSON file.
+
+    :param eval_env: The evaluation VecEnv. When the training env is a ``VecNormalize``, wrap this one in a
+        ``VecNormalize(training=False, norm_reward=False)`` too: its statistics are synced before each evaluation.
+    :param eval_every: Training episodes (counted across all training sub-envs) between evaluations.
+    :param n_eval_episodes: Deterministic test episodes per evaluation.
+    :param results_path: CSV file with columns ``episode, timesteps, success_rate, mean_return, wall_time_s``;
+        rows are appended, so a resumed run continues the same file. A JSON twin (same name, ``.json``) is rewritten.
+    :param episodes_done: Episodes already trained (when resuming), so the schedule continues where it stopped.
+    :param verbose: Print each evaluation.
+    """
+
+    def __init__(
+        self,
+        eval_env: VecEnv,
+        eval_every: int = 200,
+        n_eval_episodes: int = 100,
+        results_path: str | Path | None = None,
+        episodes_done: int = 0,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+        self.eval_env = eval_env
+        self.eval_every = eval_every
+        self.n_eval_episodes = n_eval_episodes
+        self.results_path = Path(results_path) if results_path is not None else None
+        self.episodes_done = episodes_done
+        self._next_eval = (episodes_done // eval_every + 1) * eval_every
+        self.results: list[dict[str, Any]] = self._read_existing()
+        # Wall time continues across a resume: it counts from the original start.
+        self._start_time = time.time() - (self.results[-1]["wall_time_s"] if self.results else 0.0)
+
+    def _read_existing(self) -> list[dict[str, Any]]:
+        if self.results_path is None or not self.results_path.exists():
+            return []
+        with self.results_path.open() as handle:
+            rows = list(csv.DictReader(handle))
+        return [{key: float(row[key]) if key != "episode" else int(row[key]) for key in RESULT_FIELDS} for row in rows]
+
+    def _on_step(self) -> bool:
+        self.episodes_done += int(np.sum(self.locals["dones"]))
+        if self.episodes_done >= self._next_eval and self.n_eval_episodes > 0:
+            self._next_eval = (self.episodes_done // self.eval_every + 1) * self.eval_every
+            self.evaluate()
+        return True
+
+    def evaluate(self) -> dict[str, Any]:
+        """Run one evaluation now, log it under ``eval/`` and append it to the results files.
+
+        :return: The result row.
+        """
+        train_env = self.model.get_vec_normalize_env()
+        if train_env is not None and isinstance(self.eval_env, VecNormalize):
+            sync_envs_normalization(train_env, self.eval_env)
+        success_rate, mean_return = evaluate_final_success(self.model, self.eval_env, self.n_eval_episodes)
+        row = {
+            "episode": self.episodes_done,
+            "timesteps": float(self.num_timesteps),
+            "success_rate": success_rate,
+            "mean_return": mean_return,
+            "wall_time_s": time.time() - self._start_time,
+        }
+        self.results.append(row)
+        self.logger.record("eval/success_rate", success_rate)
+        self.logger.record("eval/mean_reward", mean_return)
+        self.logger.record("eval/train_episodes", self.episodes_done)
+        self.logger.dump(self.num_timesteps)
+        if self.verbose:
+            print(f"episode {self.episodes_done}: success rate {success_rate:.3f}, mean return {mean_return:.2f}")
+        self._write()
+        return row
+
+    def _write(self) -> None:
+        if self.results_path is None:
+            return
+        self.results_path.parent.mkdir(parents=True, exist_ok=True)
+        new_file = not self.results_path.exists()
+        with self.results_path.open("a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
+            if new_file:
+                writer.writeheader()
+            writer.writerow(self.results[-1])
+        self.results_path.with_suffix(".json").write_text(json.dumps(self.results, indent=1))

@@ -1,0 +1,221 @@
+"""The paper's runs as named presets over one configuration schema.
+
+Every preset is DDPG + HER with the base settings of the paper's Table S3 (as far as SB3 DDPG has them) plus a
+choice of CAI components (spec §3):
+
+============================  ==============  =====  ======  =====================================
+preset                        prioritization  bonus  active  notes
+============================  ==============  =====  ======  =====================================
+``her``                       uniform         no     no      the baseline (random ε 0.3)
+``cai-prio``                  rank            no     no      the paper's largest single gain
+``cai-bonus``                 uniform         yes    no
+``cai-active``                uniform         no     yes     random ε off (0) in active runs
+``cai-prio-bonus``            rank            yes    no
+``cai-prio-active``           rank            no     yes
+``cai-all``                   rank            yes    yes
+``cai-intrinsic``             uniform         yes    no      no HER, bonus-only reward
+============================  ==============  =====  ======  =====================================
+
+Environment-specific settings (FetchRotTable's learning rate, γ and polyak; the model's target scale) are applied
+on top of the preset, and the user's overrides on top of both.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from sb3_cai.config import Config, ConfigError, deep_update
+
+#: The default model-training schedule of the paper (spec §3): ``[first_episode, n_minibatches, recent_fraction]``
+#: per phase; training stops at ``schedule_end``.
+PAPER_SCHEDULE: list[list[float]] = [
+    [0, 40_000, 0.0],
+    [200, 10_000, 0.0],
+    [1_200, 10_000, 0.25],
+    [5_200, 5_000, 0.25],
+]
+
+BASE_CONFIG: Config = {
+    "preset": "her",
+    "env": "OneDSlide-v0",
+    "seed": 0,
+    "episodes": 20_000,
+    "algo": "ddpg",
+    "n_envs": 1,
+    "torch_threads": 1,
+    "progress_bar": True,
+    "agent": {
+        "learning_rate": 1e-3,
+        "gamma": 0.98,
+        "tau": 0.05,
+        "batch_size": 256,
+        "gradient_steps": 20,
+        "buffer_size": 500_000,
+        "warmup_episodes": 200,
+        "action_noise_sigma": 0.2,
+        "random_eps": 0.3,
+        "net_arch": [256, 256, 256],
+        "norm_obs": True,
+        "clip_obs": 5.0,
+        "device": "auto",
+    },
+    "her": {
+        "enabled": True,
+        "n_sampled_goal": 4,
+        "goal_selection_strategy": "future",
+    },
+    "cai": {
+        "prioritization": "uniform",
+        "alpha": 1.0,
+        "bonus": False,
+        "bonus_scale": 0.2,
+        "max_score": 2.0,
+        "reward_max": 0.0,
+        "extrinsic_scale": 1.0,
+        "active": False,
+        "active_eps": 0.3,
+        "n_candidates": 32,
+        "n_actions": 32,
+        "target_scale": 1.0,
+        "hidden_sizes": [256, 256, 256, 256],
+        "activation": "tanh",
+        "model_lr": 8e-4,
+        "model_batch_size": 500,
+        "train_every": 100,
+        "first_round": 200,
+        "schedule": copy.deepcopy(PAPER_SCHEDULE),
+        "schedule_end": 10_200,
+        "recent_episodes": 100,
+    },
+    "eval": {
+        "every_episodes": 200,
+        "n_episodes": 100,
+    },
+    "checkpoint": {
+        "every_episodes": 1_000,
+        "save_buffer": True,
+    },
+}
+
+#: What each preset changes relative to :data:`BASE_CONFIG`.
+PRESETS: dict[str, Config] = {
+    "her": {},
+    "cai-prio": {"cai": {"prioritization": "rank"}},
+    "cai-bonus": {"cai": {"bonus": True}},
+    "cai-active": {"cai": {"active": True}, "agent": {"random_eps": 0.0}},
+    "cai-prio-bonus": {"cai": {"prioritization": "rank", "bonus": True}},
+    "cai-prio-active": {"cai": {"prioritization": "rank", "active": True}, "agent": {"random_eps": 0.0}},
+    "cai-all": {"cai": {"prioritization": "rank", "bonus": True, "active": True}, "agent": {"random_eps": 0.0}},
+    "cai-intrinsic": {"cai": {"bonus": True, "extrinsic_scale": 0.0}, "her": {"enabled": False}},
+}
+
+#: Environment-specific settings (spec §3 and §4); keys are env ids without the ``module:`` prefix.
+ENV_SETTINGS: dict[str, Config] = {
+    "OneDSlide-v0": {"cai": {"target_scale": 1.0}},
+    "FetchPush-v4": {"cai": {"target_scale": 50.0}},
+    "FetchPickAndPlace-v4": {"cai": {"target_scale": 50.0}},
+    "FetchRotTable-v0": {
+        "agent": {"learning_rate": 3e-4, "gamma": 0.95, "tau": 0.01},
+        "cai": {"target_scale": 50.0, "hidden_sizes": [386, 386, 386, 386]},
+        "episodes": 30_000,
+    },
+    "FetchRotTableDense-v0": {
+        "agent": {"learning_rate": 3e-4, "gamma": 0.95, "tau": 0.01},
+        "cai": {"target_scale": 50.0, "hidden_sizes": [386, 386, 386, 386]},
+        "episodes": 30_000,
+    },
+}
+
+
+def uses_cai_model(config: Config) -> bool:
+    """Whether a configuration needs the CAI forward model (any of prioritization, bonus, active exploration).
+
+    :param config: A full configuration.
+    """
+    cai = config["cai"]
+    return cai["prioritization"] != "uniform" or bool(cai["bonus"]) or bool(cai["active"])
+
+
+def env_short_id(env_id: str) -> str:
+    """The env id without a ``module:`` prefix (``"cai_envs:OneDSlide-v0"`` -> ``"OneDSlide-v0"``).
+
+    :param env_id: A gymnasium id.
+    """
+    return env_id.split(":", 1)[-1]
+
+
+def make_config(preset: str, env_id: str | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Build the full configuration of a run: base settings, then the preset, the env's settings and the overrides.
+
+    :param preset: One of :data:`PRESETS`.
+    :param env_id: The gymnasium id (default: the base config's env).
+    :param overrides: A nested mapping of user overrides (validated against the schema).
+    :return: The effective configuration.
+    """
+    if preset not in PRESETS:
+        raise ConfigError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    config = deep_update(BASE_CONFIG, PRESETS[preset])
+    config["preset"] = preset
+    overrides = copy.deepcopy(overrides) if overrides else {}
+    env_id = env_id or overrides.pop("env", None) or config["env"]
+    config["env"] = env_id
+    config = deep_update(config, ENV_SETTINGS.get(env_short_id(env_id), {}))
+    if "preset" in overrides and overrides.pop("preset") != preset:
+        raise ConfigError("The preset is chosen with --preset, not by an override")
+    config = deep_update(config, overrides)
+    validate_config(config)
+    return config
+
+
+def validate_config(config: Config) -> None:
+    """Check the values that types alone do not constrain; raise :class:`ConfigError` naming the key.
+
+    :param config: A full configuration.
+    """
+    checks: list[tuple[str, bool]] = [
+        ("episodes", config["episodes"] > 0),
+        ("n_envs", config["n_envs"] >= 1),
+        ("torch_threads", config["torch_threads"] >= 1),
+        ("agent.learning_rate", config["agent"]["learning_rate"] > 0),
+        ("agent.gamma", 0 < config["agent"]["gamma"] <= 1),
+        ("agent.tau", 0 < config["agent"]["tau"] <= 1),
+        ("agent.batch_size", config["agent"]["batch_size"] >= 1),
+        ("agent.gradient_steps", config["agent"]["gradient_steps"] >= 1),
+        ("agent.buffer_size", config["agent"]["buffer_size"] >= 1),
+        ("agent.warmup_episodes", config["agent"]["warmup_episodes"] >= 1),
+        ("agent.action_noise_sigma", config["agent"]["action_noise_sigma"] >= 0),
+        ("agent.random_eps", 0 <= config["agent"]["random_eps"] <= 1),
+        ("agent.clip_obs", config["agent"]["clip_obs"] > 0),
+        ("her.n_sampled_goal", config["her"]["n_sampled_goal"] >= 0),
+        ("her.goal_selection_strategy", config["her"]["goal_selection_strategy"] in ("future", "final", "episode")),
+        ("cai.prioritization", config["cai"]["prioritization"] in ("rank", "proportional", "uniform")),
+        ("cai.alpha", config["cai"]["alpha"] > 0),
+        ("cai.bonus_scale", config["cai"]["bonus_scale"] >= 0),
+        ("cai.max_score", config["cai"]["max_score"] > 0),
+        ("cai.active_eps", 0 <= config["cai"]["active_eps"] <= 1),
+        ("cai.n_candidates", config["cai"]["n_candidates"] >= 2),
+        ("cai.n_actions", config["cai"]["n_actions"] >= 2),
+        ("cai.target_scale", config["cai"]["target_scale"] > 0),
+        ("cai.model_lr", config["cai"]["model_lr"] > 0),
+        ("cai.model_batch_size", config["cai"]["model_batch_size"] >= 1),
+        ("cai.train_every", config["cai"]["train_every"] >= 1),
+        ("cai.recent_episodes", config["cai"]["recent_episodes"] >= 1),
+        ("eval.every_episodes", config["eval"]["every_episodes"] >= 1),
+        ("eval.n_episodes", config["eval"]["n_episodes"] >= 0),
+        ("checkpoint.every_episodes", config["checkpoint"]["every_episodes"] >= 1),
+    ]
+    for key, ok in checks:
+        if not ok:
+            section, _, leaf = key.rpartition(".")
+            value = config[section][leaf] if section else config[key]
+            raise ConfigError(f"Configuration value {key}={value!r} is out of range")
+    if config["algo"] not in ("ddpg", "td3", "sac", "tqc"):
+        raise ConfigError(f"Configuration value algo={config['algo']!r}: choose one of ddpg, td3, sac, tqc")
+    if not all(isinstance(h, int) and h > 0 for h in config["cai"]["hidden_sizes"]):
+        raise ConfigError(f"Configuration value cai.hidden_sizes={config['cai']['hidden_sizes']!r} must be positive integers")
+    schedule = config["cai"]["schedule"]
+    if not schedule or any(len(phase) != 3 for phase in schedule):
+        raise ConfigError("Configuration value cai.schedule must be a list of [first_episode, n_minibatches, recent_fraction]")
+    if config["cai"]["bonus"] is False and config["cai"]["extrinsic_scale"] != 1.0:
+        raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")
