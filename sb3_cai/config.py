@@ -22,6 +22,10 @@ class ConfigError(ValueError):
     """A bad configuration key or value (the message names it)."""
 
 
+class RunError(RuntimeError):
+    """A run that cannot start or resume: an unwritable log dir, an existing run, a missing or corrupt checkpoint."""
+
+
 def deep_update(base: Config, updates: Mapping[str, Any], *, strict: bool = True, _prefix: str = "") -> Config:
     """Return a copy of ``base`` with ``updates`` applied leaf by leaf.
 

@@ -1,0 +1,116 @@
+"""The ``sb3-cai`` command line (also ``python -m sb3_cai``).
+
+``sb3-cai train`` trains one preset on one env and seed (see :mod:`sb3_cai.presets`); ``sb3-cai presets`` lists the
+presets; ``sb3-cai config`` prints the effective configuration of a preset without training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import yaml
+
+from sb3_cai.config import Config, ConfigError, RunError, deep_update, load_yaml, parse_overrides
+from sb3_cai.presets import PRESETS, make_config
+
+#: What ``sb3-cai train`` does with no arguments: chosen by measurement to show learning on a laptop CPU in about
+#: 10 minutes (see README).
+DEFAULT_PRESET = "cai-prio"
+DEFAULT_ENV = "OneDSlide-v0"
+DEFAULT_EPISODES = 1_500
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``sb3-cai``."""
+    parser = argparse.ArgumentParser(prog="sb3-cai", description="Causal Action Influence (CAI) for Stable-Baselines3")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    train = commands.add_parser("train", help="train one preset on one env and seed")
+    add_run_arguments(train)
+    train.add_argument("--log-dir", default="runs", help="parent folder of run directories (default: runs)")
+    train.add_argument("--run-name", default=None, help="run directory name (default: ENV_PRESET_sSEED)")
+    train.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a checkpointed run")
+    train.add_argument("--no-progress-bar", action="store_true", help="no progress bar (e.g. in batch jobs)")
+    train.add_argument("-v", "--verbose", action="count", default=1, help="print evaluation results")
+
+    config = commands.add_parser("config", help="print the effective configuration (YAML) and exit")
+    add_run_arguments(config)
+
+    commands.add_parser("presets", help="list the presets")
+    return parser
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments shared by ``train`` and ``config``.
+
+    :param parser: The sub-command parser.
+    """
+    parser.add_argument("--preset", default=None, help=f"one of {', '.join(PRESETS)} (default {DEFAULT_PRESET})")
+    parser.add_argument("--env", default=None, help=f"gymnasium id (default {DEFAULT_ENV})")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    parser.add_argument("--episodes", type=int, default=None, help="training episodes (default: the env's budget)")
+    parser.add_argument("--algo", default=None, help="ddpg (default), td3, sac or tqc")
+    parser.add_argument("--n-envs", type=int, default=None, help="parallel training envs (default 1)")
+    parser.add_argument("--config", action="append", default=[], metavar="YAML", help="YAML file(s) of overrides")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override one value, e.g. agent.learning_rate=3e-4"
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The effective configuration: preset, env settings, YAML files, ``--set`` overrides, then explicit flags.
+
+    :param args: Parsed arguments of ``train`` or ``config``.
+    """
+    overrides: Config = {}
+    for path in args.config:
+        overrides = deep_update(overrides, load_yaml(path), strict=False)
+    overrides = deep_update(overrides, parse_overrides(args.set), strict=False)
+    flags: dict[str, Any] = {"seed": args.seed, "episodes": args.episodes, "algo": args.algo, "n_envs": args.n_envs}
+    overrides.update({key: value for key, value in flags.items() if value is not None})
+    no_arguments = args.preset is None and args.env is None and args.episodes is None and "episodes" not in overrides
+    preset = args.preset or overrides.pop("preset", None) or DEFAULT_PRESET
+    env_id = args.env or overrides.pop("env", None) or DEFAULT_ENV
+    if no_arguments:
+        # The no-argument default is a short demonstration run, not the paper's 20,000-episode budget.
+        overrides["episodes"] = DEFAULT_EPISODES
+    return make_config(preset, env_id, overrides)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sb3-cai`` console script.
+
+    :param argv: Arguments (default: ``sys.argv[1:]``).
+    :return: The exit code.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "presets":
+            for name, changes in PRESETS.items():
+                print(f"{name:16s} {yaml.safe_dump(changes, default_flow_style=True).strip()}")
+            return 0
+        if args.command == "config":
+            print(yaml.safe_dump(config_from_args(args), sort_keys=False), end="")
+            return 0
+        from sb3_cai import training
+
+        if args.resume is not None:
+            extra = {"episodes": args.episodes} if args.episodes is not None else {}
+            run_dir = training.resume(args.resume, progress_bar=not args.no_progress_bar, verbose=args.verbose, **extra)
+        else:
+            config = config_from_args(args)
+            if args.no_progress_bar:
+                config["progress_bar"] = False
+            run_dir = training.train(config, log_dir=args.log_dir, run_name=args.run_name, verbose=args.verbose)
+        print(f"run finished: {run_dir}")
+        return 0
+    except (ConfigError, RunError) as error:
+        print(f"sb3-cai: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

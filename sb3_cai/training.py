@@ -1,0 +1,451 @@
+"""Build and run one training run from a configuration: envs, agent, CAI components, evaluation, checkpoints.
+
+This module wires sb3-cai's public components together on SB3's DDPG (or TD3/SAC/TQC) exactly as a user would by
+hand; the CLI (:mod:`sb3_cai.cli`) is a thin layer over :func:`train` and :func:`resume`.
+
+A run directory holds::
+
+    config.yaml           the effective configuration (preset + env settings + overrides)
+    results.csv / .json   evaluation rows: episode, timesteps, success_rate, mean_return, wall_time_s
+    tb/                   TensorBoard event files (SB3's rollout/, train/, eval/ and sb3-cai's cai/ tags)
+    checkpoint/           model.zip, vecnormalize.pkl, cai_model.pt, replay_buffer.pkl, state.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+
+from sb3_cai.config import Config, ConfigError, RunError, load_yaml, save_yaml
+from sb3_cai.evaluation import EpisodeEvalCallback
+from sb3_cai.presets import uses_cai_model
+
+CONFIG_FILE = "config.yaml"
+RESULTS_FILE = "results.csv"
+CHECKPOINT_DIR = "checkpoint"
+STATE_FILE = "state.json"
+
+
+def algorithm_class(name: str) -> type[OffPolicyAlgorithm]:
+    """The SB3 / sb3-contrib class for an algorithm name.
+
+    :param name: ``ddpg``, ``td3``, ``sac`` or ``tqc``.
+    """
+    if name == "tqc":
+        from sb3_contrib import TQC
+
+        return TQC
+    classes: dict[str, type[OffPolicyAlgorithm]] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
+    if name not in classes:
+        raise ConfigError(f"Unknown algorithm {name!r}; choose one of ddpg, td3, sac, tqc")
+    return classes[name]
+
+
+def ensure_env_registered(env_id: str) -> None:
+    """Make sure ``env_id`` can be made: register gymnasium-robotics' and cai_envs' environments.
+
+    :param env_id: A gymnasium id, possibly with a ``module:`` prefix.
+    """
+    if ":" in env_id:
+        return  # gym.make imports the module itself
+    import cai_envs  # noqa: F401  (registers on import)
+
+    if env_id not in gym.registry:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    if env_id not in gym.registry:
+        raise ConfigError(f"Unknown environment {env_id!r}: not registered by gymnasium, gymnasium-robotics or cai_envs")
+
+
+def episode_length(env_id: str) -> int:
+    """The time limit of a registered env (HER needs fixed-length, never-terminating episodes).
+
+    :param env_id: A registered gymnasium id.
+    """
+    ensure_env_registered(env_id)
+    spec = gym.spec(env_id)
+    if spec.max_episode_steps is None:
+        raise ConfigError(f"Environment {env_id!r} has no time limit (max_episode_steps); HER needs one")
+    return int(spec.max_episode_steps)
+
+
+def make_env_factory(env_id: str, seed: int, config: Config | None = None) -> Callable[[], gym.Env]:
+    """A picklable factory for one training or evaluation env.
+
+    :param env_id: The gymnasium id.
+    :param seed: Seed of this sub-env (applied by the VecEnv at the first reset).
+    :param config: The run configuration; when given and ``cai.bonus`` is on, the env is wrapped in
+        :class:`~sb3_cai.wrappers.CAIBonusWrapper` (training env only; evaluation envs get ``None``).
+    """
+    bonus_kwargs: dict[str, float] | None = None
+    if config is not None and config["cai"]["bonus"]:
+        cai = config["cai"]
+        bonus_kwargs = {
+            "bonus_scale": cai["bonus_scale"],
+            "max_score": cai["max_score"],
+            "reward_max": cai["reward_max"],
+            "extrinsic_scale": cai["extrinsic_scale"],
+        }
+    return _EnvFactory(env_id, bonus_kwargs)
+
+
+class _EnvFactory:
+    """Callable that builds one env (a class rather than a closure, so that SubprocVecEnv pickles it by reference)."""
+
+    def __init__(self, env_id: str, bonus_kwargs: dict[str, float] | None) -> None:
+        self.env_id = env_id
+        self.bonus_kwargs = bonus_kwargs
+
+    def __call__(self) -> gym.Env:
+        ensure_env_registered(self.env_id)
+        env: gym.Env = gym.make(self.env_id)
+        env = Monitor(env, info_keywords=("is_success",))
+        if self.bonus_kwargs is not None:
+            from sb3_cai.wrappers import CAIBonusWrapper
+
+            env = CAIBonusWrapper(env, **self.bonus_kwargs)
+        return env
+
+
+def make_vec_env(config: Config, *, evaluation: bool = False) -> VecEnv:
+    """The training (or evaluation) VecEnv of a run, with VecNormalize when ``agent.norm_obs`` is on.
+
+    :param config: The run configuration.
+    :param evaluation: Build the evaluation env: no bonus, one sub-env, normalization statistics frozen (they are
+        synced from the training env before each evaluation).
+    """
+    n_envs = 1 if evaluation else config["n_envs"]
+    seed = config["seed"] + (10_000 if evaluation else 0)
+    factories = [make_env_factory(config["env"], seed + i, None if evaluation else config) for i in range(n_envs)]
+    venv: VecEnv = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
+    venv.seed(seed)
+    if config["agent"]["norm_obs"]:
+        venv = VecNormalize(
+            venv, norm_obs=True, norm_reward=False, clip_obs=config["agent"]["clip_obs"], training=not evaluation
+        )
+    return venv
+
+
+def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> OffPolicyAlgorithm:
+    """The SB3 agent of a run: DDPG + (CAI)HerReplayBuffer with the paper's base settings (spec §3, Table S3).
+
+    :param config: The run configuration.
+    :param env: The training VecEnv.
+    :param tensorboard_log: TensorBoard folder (``None`` disables it).
+    """
+    agent = config["agent"]
+    horizon = episode_length(config["env"])
+    n_envs = config["n_envs"]
+    algo_class = algorithm_class(config["algo"])
+    replay_buffer_class: type[HerReplayBuffer]
+    buffer_kwargs: dict[str, Any] = {
+        "n_sampled_goal": config["her"]["n_sampled_goal"] if config["her"]["enabled"] else 0,
+        "goal_selection_strategy": config["her"]["goal_selection_strategy"],
+    }
+    if uses_cai_model(config):
+        from sb3_cai.buffers import CAIHerReplayBuffer
+
+        replay_buffer_class = CAIHerReplayBuffer
+        buffer_kwargs.update(prioritization=config["cai"]["prioritization"], alpha=config["cai"]["alpha"])
+    else:
+        replay_buffer_class = HerReplayBuffer
+    kwargs: dict[str, Any] = {
+        "learning_rate": agent["learning_rate"],
+        "buffer_size": agent["buffer_size"],
+        "learning_starts": agent["warmup_episodes"] * horizon,
+        "batch_size": agent["batch_size"],
+        "tau": agent["tau"],
+        "gamma": agent["gamma"],
+        # One round of updates per collected episode (per episode of every sub-env when n_envs > 1).
+        "train_freq": (1, "episode") if n_envs == 1 else (horizon, "step"),
+        "gradient_steps": agent["gradient_steps"] * n_envs,
+        "replay_buffer_class": replay_buffer_class,
+        "replay_buffer_kwargs": buffer_kwargs,
+        "policy_kwargs": {"net_arch": list(agent["net_arch"])},
+        "tensorboard_log": tensorboard_log,
+        "seed": config["seed"],
+        "device": agent["device"],
+        "verbose": 0,
+    }
+    if config["algo"] in ("ddpg", "td3"):
+        action_dim = int(np.prod(env.action_space.shape))
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(action_dim), agent["action_noise_sigma"] * np.ones(action_dim))
+    return algo_class("MultiInputPolicy", env, **kwargs)
+
+
+def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallback | None]:
+    """The CAI model-training callback (when the config uses the model) and the exploration callback.
+
+    :param config: The run configuration.
+    :return: ``(training_callback, exploration_callback)``; either may be ``None``.
+    """
+    from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
+    from sb3_cai.schedule import CAITrainingSchedule
+
+    cai = config["cai"]
+    training_callback: BaseCallback | None = None
+    if uses_cai_model(config):
+        schedule = CAITrainingSchedule.from_phases(
+            cai["schedule"],
+            first_round=cai["first_round"],
+            train_every=cai["train_every"],
+            end=cai["schedule_end"],
+            batch_size=cai["model_batch_size"],
+            recent_episodes=cai["recent_episodes"],
+        )
+        training_callback = CAIModelTrainingCallback(
+            schedule=schedule,
+            model_kwargs={
+                "hidden_sizes": tuple(cai["hidden_sizes"]),
+                "activation": cai["activation"],
+                "target_scale": cai["target_scale"],
+            },
+            learning_rate=cai["model_lr"],
+            n_actions=cai["n_actions"],
+            seed=config["seed"],
+        )
+    exploration_callback: BaseCallback | None = None
+    active_eps = cai["active_eps"] if cai["active"] else 0.0
+    if active_eps > 0 or config["agent"]["random_eps"] > 0:
+        exploration_callback = ActiveExplorationCallback(
+            eps=active_eps,
+            random_eps=config["agent"]["random_eps"],
+            n_candidates=cai["n_candidates"],
+            seed=config["seed"] + 1,
+        )
+    return training_callback, exploration_callback
+
+
+class RunCheckpointCallback(BaseCallback):
+    """Save everything needed to resume every ``every_episodes`` training episodes (and at the end of training).
+
+    Files go to ``checkpoint_dir``: ``model.zip`` (SB3), ``vecnormalize.pkl``, ``cai_model.pt`` (the CAI
+    training callback's state), ``replay_buffer.pkl`` (optional) and ``state.json`` (episode counter), each written to
+    a temporary name and renamed, so that an interrupted save never leaves a half-written checkpoint behind.
+
+    :param checkpoint_dir: The folder.
+    :param every_episodes: Training episodes between checkpoints.
+    :param save_buffer: Also save the replay buffer (large, but needed to resume without losing data).
+    :param cai_callback: The CAI model-training callback whose state to save (``None`` when the run has none).
+    :param episodes_done: Episodes already trained (when resuming).
+    """
+
+    def __init__(
+        self,
+        checkpoint_dir: str | Path,
+        every_episodes: int,
+        save_buffer: bool = True,
+        cai_callback: BaseCallback | None = None,
+        episodes_done: int = 0,
+    ) -> None:
+        super().__init__(verbose=0)
+        self.checkpoint_dir = Path(checkpoint_dir)
+        self.every_episodes = every_episodes
+        self.save_buffer = save_buffer
+        self.cai_callback = cai_callback
+        self.episodes_done = episodes_done
+        self._next = (episodes_done // every_episodes + 1) * every_episodes
+
+    def _on_step(self) -> bool:
+        self.episodes_done += int(np.sum(self.locals["dones"]))
+        if self.episodes_done >= self._next:
+            self._next = (self.episodes_done // self.every_episodes + 1) * self.every_episodes
+            self.save()
+        return True
+
+    def _on_training_end(self) -> None:
+        self.save()
+
+    def save(self) -> None:
+        """Write a complete checkpoint now."""
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        start = time.time()
+        _atomic(self.checkpoint_dir / "model.zip", lambda tmp: self.model.save(tmp))
+        vec_normalize = self.model.get_vec_normalize_env()
+        if vec_normalize is not None:
+            _atomic(self.checkpoint_dir / "vecnormalize.pkl", lambda tmp: vec_normalize.save(tmp))
+        if self.cai_callback is not None:
+            _atomic(self.checkpoint_dir / "cai_model.pt", lambda tmp: self.cai_callback.save(tmp))  # type: ignore[union-attr]
+        if self.save_buffer:
+            _atomic(self.checkpoint_dir / "replay_buffer.pkl", lambda tmp: self.model.save_replay_buffer(tmp))
+        state = {"episodes_done": self.episodes_done, "num_timesteps": self.model.num_timesteps, "saved_at": time.time()}
+        _atomic(self.checkpoint_dir / STATE_FILE, lambda tmp: Path(tmp).write_text(json.dumps(state)))
+        self.logger.record("time/checkpoint_s", time.time() - start)
+
+
+def _atomic(path: Path, write: Callable[[str], Any]) -> None:
+    """Write ``path`` through a temporary file in the same folder and rename it into place.
+
+    :param path: The final file.
+    :param write: Writes the content to the given temporary path.
+    """
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    write(str(tmp))
+    os.replace(tmp, path)
+
+
+def _prepare_run_dir(log_dir: str | Path, run_name: str) -> Path:
+    run_dir = Path(log_dir) / run_name
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise RunError(f"Cannot write to the log dir {str(run_dir)!r}: {error}") from error
+    if (run_dir / CONFIG_FILE).exists():
+        raise RunError(
+            f"Run directory {str(run_dir)!r} already holds a run; continue it with --resume {run_dir} or pick --run-name"
+        )
+    return run_dir
+
+
+def default_run_name(config: Config) -> str:
+    """``ENV_PRESET_sSEED`` (env id without a module prefix).
+
+    :param config: The run configuration.
+    """
+    env = config["env"].split(":", 1)[-1]
+    return f"{env}_{config['preset']}_s{config['seed']}"
+
+
+def train(config: Config, log_dir: str | Path = "runs", run_name: str | None = None, verbose: int = 1) -> Path:
+    """Train a run from scratch.
+
+    :param config: The effective configuration (see :func:`sb3_cai.presets.make_config`).
+    :param log_dir: Parent folder of run directories.
+    :param run_name: Run directory name (default :func:`default_run_name`).
+    :param verbose: Print evaluation results.
+    :return: The run directory.
+    """
+    run_dir = _prepare_run_dir(log_dir, run_name or default_run_name(config))
+    save_yaml(config, run_dir / CONFIG_FILE)
+    th.set_num_threads(config["torch_threads"])
+    env = make_vec_env(config)
+    agent = build_agent(config, env, tensorboard_log=str(run_dir / "tb"))
+    training_callback, exploration_callback = build_cai_callbacks(config)
+    _learn(config, run_dir, agent, training_callback, exploration_callback, episodes_done=0, verbose=verbose)
+    return run_dir
+
+
+def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool = True, verbose: int = 1) -> Path:
+    """Continue a checkpointed run with nothing lost: agent, normalization statistics, replay buffer with its
+    scores, CAI model and optimizer, episode counters and the results file.
+
+    :param run_dir: The run directory written by :func:`train`.
+    :param episodes: New total budget in episodes (default: the saved configuration's).
+    :param progress_bar: Show SB3's progress bar.
+    :param verbose: Print evaluation results.
+    :return: The run directory.
+    """
+    run_dir = Path(run_dir)
+    checkpoint = run_dir / CHECKPOINT_DIR
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise RunError(f"{str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
+    config = load_yaml(run_dir / CONFIG_FILE)
+    if episodes is not None:
+        config["episodes"] = episodes
+    config["progress_bar"] = progress_bar
+    for name in ("model.zip", STATE_FILE):
+        if not (checkpoint / name).is_file():
+            raise RunError(f"Run {str(run_dir)!r} has no checkpoint to resume from ({checkpoint / name} is missing)")
+    try:
+        state = json.loads((checkpoint / STATE_FILE).read_text())
+        episodes_done = int(state["episodes_done"])
+    except (ValueError, KeyError, TypeError) as error:
+        raise RunError(f"Corrupt checkpoint state {str(checkpoint / STATE_FILE)!r}: {error}") from error
+    th.set_num_threads(config["torch_threads"])
+    env = make_vec_env(config)
+    if isinstance(env, VecNormalize):
+        env = _load_vec_normalize(checkpoint / "vecnormalize.pkl", env.venv)
+    try:
+        agent = algorithm_class(config["algo"]).load(
+            checkpoint / "model.zip", env=env, tensorboard_log=str(run_dir / "tb"), device=config["agent"]["device"]
+        )
+    except Exception as error:  # SB3 raises many types for a damaged zip
+        raise RunError(f"Corrupt checkpoint {str(checkpoint / 'model.zip')!r}: {error}") from error
+    if (checkpoint / "replay_buffer.pkl").is_file():
+        try:
+            agent.load_replay_buffer(checkpoint / "replay_buffer.pkl")
+        except Exception as error:
+            raise RunError(f"Corrupt replay buffer {str(checkpoint / 'replay_buffer.pkl')!r}: {error}") from error
+    training_callback, exploration_callback = build_cai_callbacks(config)
+    if training_callback is not None:
+        if not (checkpoint / "cai_model.pt").is_file():
+            raise RunError(f"Run {str(run_dir)!r} uses CAI but its checkpoint has no cai_model.pt")
+        try:
+            training_callback.load(checkpoint / "cai_model.pt")  # type: ignore[attr-defined]
+        except Exception as error:
+            raise RunError(f"Corrupt CAI model checkpoint {str(checkpoint / 'cai_model.pt')!r}: {error}") from error
+    _learn(config, run_dir, agent, training_callback, exploration_callback, episodes_done=episodes_done, verbose=verbose)
+    return run_dir
+
+
+def _load_vec_normalize(path: Path, venv: VecEnv) -> VecNormalize:
+    if not path.is_file():
+        raise RunError(f"Checkpoint has no normalization statistics ({path} is missing)")
+    try:
+        return VecNormalize.load(str(path), venv)
+    except Exception as error:
+        raise RunError(f"Corrupt normalization statistics {str(path)!r}: {error}") from error
+
+
+def _learn(
+    config: Config,
+    run_dir: Path,
+    agent: BaseAlgorithm,
+    training_callback: BaseCallback | None,
+    exploration_callback: BaseCallback | None,
+    episodes_done: int,
+    verbose: int,
+) -> None:
+    horizon = episode_length(config["env"])
+    remaining = config["episodes"] - episodes_done
+    if remaining <= 0:
+        raise RunError(
+            f"Run {str(run_dir)!r} already trained {episodes_done} of {config['episodes']} episodes; pass a larger --episodes"
+        )
+    eval_env = make_vec_env(config, evaluation=True)
+    evaluation = EpisodeEvalCallback(
+        eval_env,
+        eval_every=config["eval"]["every_episodes"],
+        n_eval_episodes=config["eval"]["n_episodes"],
+        results_path=run_dir / RESULTS_FILE,
+        episodes_done=episodes_done,
+        verbose=verbose,
+    )
+    checkpoint = RunCheckpointCallback(
+        run_dir / CHECKPOINT_DIR,
+        every_episodes=config["checkpoint"]["every_episodes"],
+        save_buffer=config["checkpoint"]["save_buffer"],
+        cai_callback=training_callback,
+        episodes_done=episodes_done,
+    )
+    callbacks = [cb for cb in (training_callback, exploration_callback) if cb is not None] + [evaluation, checkpoint]
+    try:
+        agent.learn(
+            total_timesteps=remaining * horizon,
+            callback=CallbackList(callbacks),
+            progress_bar=config["progress_bar"],
+            reset_num_timesteps=episodes_done == 0,
+            tb_log_name="run",
+        )
+    finally:
+        eval_env.close()
+        agent.get_env().close()  # type: ignore[union-attr]
