@@ -1,1 +1,25 @@
-"""The influence core: KL-to-mixture estimates, the Gaussian forward model, the scorer and the trainer."""
+"""The influence core: KL-to-mixture estimates, the Gaussian forward model, the scorer and the trainer.
+
+This package knows tensors and models, never SB3 algorithms; the replay-buffer helpers in
+:mod:`sb3_cai.influence.buffer_data` are duck-typed on the arrays of an SB3 ``HerReplayBuffer``.
+"""
+
+from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_transition_indices, valid_transition_indices
+from sb3_cai.influence.kl import KL_APPROXIMATIONS, cai_from_gaussians, gaussian_entropy, kl_to_mixture
+from sb3_cai.influence.model import CAIModel, gaussian_nll
+from sb3_cai.influence.scorer import CAIScorer
+from sb3_cai.influence.trainer import CAIModelTrainer
+
+__all__ = [
+    "KL_APPROXIMATIONS",
+    "CAIModel",
+    "CAIModelTrainer",
+    "CAIScorer",
+    "cai_from_gaussians",
+    "gather_transitions",
+    "gaussian_entropy",
+    "gaussian_nll",
+    "kl_to_mixture",
+    "newest_episode_transition_indices",
+    "valid_transition_indices",
+]

@@ -1,0 +1,310 @@
+"""The forward model of CAI: a diagonal-Gaussian MLP ``p(Δ achieved goal | observation, action)`` (method spec §2)."""
+
+import importlib
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+from torch.nn.utils import parametrize
+from torch.nn.utils.parametrizations import spectral_norm
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "tanh": nn.Tanh,
+    "relu": nn.ReLU,
+    "elu": nn.ELU,
+    "leaky_relu": nn.LeakyReLU,
+    "gelu": nn.GELU,
+    "silu": nn.SiLU,
+}
+
+
+def gaussian_nll(mean: th.Tensor, var: th.Tensor, target: th.Tensor) -> th.Tensor:
+    """
+    Gaussian negative log-likelihood of ``target`` under ``N(mean, diag var)``, summed over dimensions and averaged
+    over the batch (paper Eq. 5): ``mean_b Σ_d ½[(y − μ)²/v + log v + log 2π]``.
+
+    Unlike ``torch.nn.GaussianNLLLoss`` this keeps the ``log 2π`` constant and sums over dimensions, so the value is
+    the true NLL in nats per sample and can be compared with closed forms.
+
+    :param mean: Predicted means of shape (B, D).
+    :param var: Predicted variances of shape (B, D), strictly positive.
+    :param target: Targets of shape (B, D).
+    :return: Scalar tensor.
+    """
+    if mean.shape != var.shape or mean.shape != target.shape:
+        raise ValueError(
+            "mean, var and target must have the same shape, "
+            f"got {tuple(mean.shape)}, {tuple(var.shape)}, {tuple(target.shape)}"
+        )
+    per_dim = (target - mean) ** 2 / var + th.log(var) + _LOG_2PI
+    return 0.5 * per_dim.sum(dim=-1).mean()
+
+
+def resolve_activation(activation: str | type[nn.Module]) -> type[nn.Module]:
+    """
+    Turn an activation given by name (``"tanh"``, ``"relu"``, ...) or as an ``nn.Module`` class into the class.
+
+    :param activation: A key of :data:`ACTIVATIONS` or a subclass of ``nn.Module`` constructible without arguments.
+    :return: The activation class.
+    """
+    if isinstance(activation, str):
+        key = activation.lower()
+        if key not in ACTIVATIONS:
+            raise ValueError(f"Unknown activation {activation!r}; use one of {sorted(ACTIVATIONS)} or an nn.Module class")
+        return ACTIVATIONS[key]
+    if isinstance(activation, type) and issubclass(activation, nn.Module):
+        return activation
+    raise TypeError(f"activation must be a name or an nn.Module subclass, got {activation!r}")
+
+
+def _activation_to_serializable(activation: str | type[nn.Module]) -> str:
+    """Name an activation so that :meth:`CAIModel.load` can rebuild it without unpickling a class."""
+    if isinstance(activation, str):
+        return activation.lower()
+    for name, cls in ACTIVATIONS.items():
+        if cls is activation:
+            return name
+    return f"{activation.__module__}:{activation.__qualname__}"
+
+
+def _activation_from_serializable(name: str) -> str | type[nn.Module]:
+    if ":" not in name:
+        return name
+    module_name, qualname = name.split(":", 1)
+    obj: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+class CAIModel(nn.Module):
+    """
+    Diagonal-Gaussian forward model ``p(target | observation, action) = N(μ(s, a), diag σ²(s, a))``.
+
+    The target is ``target_scale · (achieved_goal_{t+1} − achieved_goal_t)``; the trainer applies the scale, the model
+    only records it. Architecture (the RL setting of the paper, Table S4): input normalisation by a BatchNorm without
+    learnable parameters (batch statistics in training, running statistics in eval mode, so scoring does not depend
+    on the batch), ``hidden_sizes`` layers with ``activation``, and two linear heads from the last hidden layer for the
+    mean and the variance. The variance is ``softplus(head + c) + min_var`` clamped to ``[min_var, max_var]``, with
+    ``c`` chosen so that a zero head output gives variance 1: the NLL starts well conditioned. Training a Gaussian
+    likelihood can be unstable, so spectral normalisation bounds the variance head (and optionally the hidden
+    layers); the mean head is never normalised because that hurts prediction. Weights are orthogonally initialised,
+    biases are zero.
+
+    :param obs_dim: Size of the observation vector (``obs["observation"]``, without the goal).
+    :param action_dim: Size of the action vector.
+    :param target_dim: Size of the target (the achieved goal, e.g. 3 for an object position).
+    :param hidden_sizes: Widths of the hidden layers; the RL default is 4 × 256.
+    :param activation: Hidden activation, a name (``"tanh"``, ``"relu"``, ...) or an ``nn.Module`` class.
+    :param input_norm: Normalise the concatenated input with ``BatchNorm1d(affine=False, momentum=0.1)``.
+    :param spectral_norm_hidden: Apply spectral normalisation to every hidden layer (the offline-evaluation setting).
+    :param spectral_norm_variance: Apply spectral normalisation to the variance head.
+    :param min_var: Smallest variance (also added after the softplus), keeps the NLL finite.
+    :param max_var: Largest variance.
+    :param target_scale: Factor the trainer applies to Δ achieved goal (50 on Fetch, 1 on 1D-Slide); stored here so
+        that a saved model carries the units of its outputs.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        target_dim: int,
+        hidden_sizes: Sequence[int] = (256, 256, 256, 256),
+        activation: str | type[nn.Module] = "tanh",
+        input_norm: bool = True,
+        spectral_norm_hidden: bool = False,
+        spectral_norm_variance: bool = True,
+        min_var: float = 1e-8,
+        max_var: float = 200.0,
+        target_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim), ("target_dim", target_dim)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        if len(hidden_sizes) == 0 or min(hidden_sizes) < 1:
+            raise ValueError(f"hidden_sizes must be a non-empty sequence of positive integers, got {hidden_sizes!r}")
+        if not 0.0 < min_var < 1.0 < max_var:
+            raise ValueError(
+                f"Need 0 < min_var < 1 < max_var so that the initial variance 1 is reachable, got {min_var}, {max_var}"
+            )
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.target_dim = target_dim
+        self.target_scale = float(target_scale)
+        self.min_var = float(min_var)
+        self.max_var = float(max_var)
+        self._kwargs: dict[str, Any] = dict(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            target_dim=target_dim,
+            hidden_sizes=hidden_sizes,
+            activation=_activation_to_serializable(activation),
+            input_norm=bool(input_norm),
+            spectral_norm_hidden=bool(spectral_norm_hidden),
+            spectral_norm_variance=bool(spectral_norm_variance),
+            min_var=self.min_var,
+            max_var=self.max_var,
+            target_scale=self.target_scale,
+        )
+        # softplus(c) + min_var = 1  =>  c = log(exp(1 - min_var) - 1)
+        self.var_offset = math.log(math.expm1(1.0 - self.min_var))
+
+        in_dim = obs_dim + action_dim
+        self.input_norm: nn.BatchNorm1d | None = nn.BatchNorm1d(in_dim, affine=False, momentum=0.1) if input_norm else None
+        activation_cls = resolve_activation(activation)
+        self.hidden = nn.ModuleList()
+        self.activations = nn.ModuleList()
+        for width in hidden_sizes:
+            self.hidden.append(self._make_linear(in_dim, width, spectral_norm_hidden))
+            self.activations.append(activation_cls())
+            in_dim = width
+        self.mean_head = self._make_linear(in_dim, target_dim, False)
+        self.var_head = self._make_linear(in_dim, target_dim, spectral_norm_variance)
+
+    @staticmethod
+    def _make_linear(in_features: int, out_features: int, use_spectral_norm: bool) -> nn.Linear:
+        """Orthogonal weights, zero bias, then (optionally) spectral normalisation of the initialised weight."""
+        layer = nn.Linear(in_features, out_features)
+        nn.init.orthogonal_(layer.weight)
+        nn.init.zeros_(layer.bias)
+        if use_spectral_norm:
+            spectral_norm(layer)  # registers a parametrization on `layer` in place
+        return layer
+
+    @property
+    def arch(self) -> dict[str, Any]:
+        """The constructor arguments, enough to rebuild this model with :meth:`from_kwargs` (a copy)."""
+        return dict(self._kwargs)
+
+    def get_constructor_kwargs(self) -> dict[str, Any]:
+        """:return: The constructor arguments (JSON-friendly: the activation is stored by name)."""
+        return self.arch
+
+    @classmethod
+    def from_kwargs(cls, kwargs: dict[str, Any]) -> "CAIModel":
+        """
+        Build a fresh model from :meth:`get_constructor_kwargs`.
+
+        :param kwargs: The dictionary returned by :meth:`get_constructor_kwargs`.
+        """
+        kwargs = dict(kwargs)
+        kwargs["activation"] = _activation_from_serializable(kwargs["activation"])
+        return cls(**kwargs)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """
+        Save constructor arguments and weights (incl. BatchNorm statistics and spectral-norm vectors) with ``torch.save``.
+
+        :param path: File to write.
+        """
+        th.save({"kwargs": self.get_constructor_kwargs(), "state_dict": self.state_dict()}, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: th.device | str = "cpu") -> "CAIModel":
+        """
+        Rebuild a model written by :meth:`save`; it is returned in eval mode.
+
+        :param path: File written by :meth:`save`.
+        :param device: Device to put the model on.
+        """
+        data = th.load(path, map_location=device, weights_only=True)
+        model = cls.from_kwargs(data["kwargs"])
+        model.load_state_dict(data["state_dict"])
+        model.to(device)
+        model.eval()
+        return model
+
+    def _check_inputs(self, obs: th.Tensor, action: th.Tensor) -> None:
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape (B, obs_dim={self.obs_dim}), got {tuple(obs.shape)}")
+        if action.ndim != 2 or action.shape[1] != self.action_dim:
+            raise ValueError(f"action must have shape (B, action_dim={self.action_dim}), got {tuple(action.shape)}")
+        if obs.shape[0] != action.shape[0]:
+            raise ValueError(f"obs and action must have the same batch size, got {obs.shape[0]} and {action.shape[0]}")
+
+    def _variance(self, head: th.Tensor) -> th.Tensor:
+        return (F.softplus(head + self.var_offset) + self.min_var).clamp(self.min_var, self.max_var)
+
+    def _heads(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        return self.mean_head(features), self._variance(self.var_head(features))
+
+    def forward(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Predict the Gaussian over the (scaled) change of the achieved goal.
+
+        :param obs: Observations of shape (B, obs_dim).
+        :param action: Actions of shape (B, action_dim).
+        :return: ``(mean, var)``, each of shape (B, target_dim).
+        """
+        self._check_inputs(obs, action)
+        x = th.cat([obs, action], dim=-1)
+        if self.input_norm is not None:
+            x = self.input_norm(x)
+        for layer, activation in zip(self.hidden, self.activations, strict=True):
+            x = activation(layer(x))
+        return self._heads(x)
+
+    def forward_expanded(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Predict for ``K`` actions per observation: the scorer's batched query.
+
+        In eval mode this computes the observation's share of the first layer once per observation instead of once per
+        (observation, action) pair; the result equals ``forward`` on the repeated observations up to rounding. In
+        training mode it simply calls :meth:`forward` (BatchNorm must then see the repeated batch).
+
+        :param obs: Observations of shape (N, obs_dim).
+        :param actions: Actions of shape (N, K, action_dim).
+        :return: ``(mean, var)``, each of shape (N, K, target_dim).
+        """
+        if obs.ndim != 2 or actions.ndim != 3 or obs.shape[0] != actions.shape[0]:
+            raise ValueError(
+                f"obs must be (N, obs_dim) and actions (N, K, action_dim), got {tuple(obs.shape)} and {tuple(actions.shape)}"
+            )
+        n_states, n_actions = actions.shape[:2]
+        if self.training:
+            flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(n_states * n_actions, -1)
+            mean, var = self(flat_obs, actions.reshape(n_states * n_actions, -1))
+            return mean.view(n_states, n_actions, -1), var.view(n_states, n_actions, -1)
+        self._check_inputs(obs, actions[:, 0])
+        if self.input_norm is not None:
+            obs, actions = self._normalize_split(obs, actions)
+        first = self.hidden[0]
+        assert isinstance(first, nn.Linear)
+        weight, bias = first.weight, first.bias
+        # W [s; a] + b = (W_s s + b) + W_a a: the observation part is shared by the K actions.
+        obs_part = F.linear(obs, weight[:, : self.obs_dim], bias)  # (N, H)
+        action_part = actions.reshape(n_states * n_actions, self.action_dim) @ weight[:, self.obs_dim :].t()
+        x = action_part.view(n_states, n_actions, -1).add_(obs_part.unsqueeze(1)).view(n_states * n_actions, -1)
+        x = self.activations[0](x)
+        for layer, activation in zip(self.hidden[1:], self.activations[1:], strict=True):
+            x = activation(layer(x))
+        mean, var = self._heads(x)
+        return mean.view(n_states, n_actions, -1), var.view(n_states, n_actions, -1)
+
+    def _normalize_split(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Eval-mode input BatchNorm applied to the observation and the action parts separately (it is per-feature)."""
+        assert self.input_norm is not None
+        norm = self.input_norm
+        assert norm.running_mean is not None and norm.running_var is not None
+        scale = th.rsqrt(norm.running_var + norm.eps)
+        shift = -norm.running_mean * scale
+        obs = obs * scale[: self.obs_dim] + shift[: self.obs_dim]
+        actions = actions * scale[self.obs_dim :] + shift[self.obs_dim :]
+        return obs, actions
+
+    def spectral_norm_cached(self) -> Any:
+        """
+        Context manager that computes each spectrally normalised weight once instead of at every forward call.
+
+        Use it around many forward passes without a parameter update in between (scoring a whole buffer).
+        """
+        return parametrize.cached()

@@ -1,0 +1,237 @@
+"""From raw observations to CAI scores: sample actions, query the forward model in one batched pass, estimate the KL."""
+
+from collections.abc import Callable
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from torch import nn
+from torch.nn.utils import parametrize
+
+from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy, kl_to_mixture
+from sb3_cai.influence.utils import module_mode
+
+# Working-memory budget per chunk. Per state the scorer holds about 3 hidden activations of K × width floats and a
+# few (K, K, D) tensors of the KL; at K = 32 with 4 × 256 layers that is ~0.15 MB, so chunks of ~1,000 states stay
+# near this budget while keeping matrix products large enough to run at full speed (see docs/performance.md).
+DEFAULT_CHUNK_BYTES = 192 * 2**20
+_MIN_CHUNK, _MAX_CHUNK = 16, 65_536
+
+
+def _check_box(action_space: spaces.Space) -> spaces.Box:
+    if not isinstance(action_space, spaces.Box):
+        raise TypeError(f"action_space must be a gymnasium.spaces.Box, got {type(action_space).__name__}")
+    if len(action_space.shape) != 1:
+        raise ValueError(f"action_space must be one-dimensional, got shape {action_space.shape}")
+    finite = np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))
+    if not (action_space.is_bounded("both") and finite):
+        raise ValueError("action_space must be bounded on both sides (finite low and high) to draw uniform actions")
+    return action_space
+
+
+def _model_dim(model: nn.Module, name: str) -> int:
+    value = getattr(model, name, None)
+    if not isinstance(value, (int, np.integer)) or value < 1:
+        raise TypeError(f"model must have a positive integer attribute {name!r} (like CAIModel), got {value!r}")
+    return int(value)
+
+
+def _model_device_dtype(model: nn.Module) -> tuple[th.device, th.dtype]:
+    for tensor in [*model.parameters(), *model.buffers()]:
+        if tensor.is_floating_point():
+            return tensor.device, tensor.dtype
+    return th.device("cpu"), th.get_default_dtype()
+
+
+class CAIScorer:
+    """
+    Causal Action Influence scores of states under a learned forward model (paper Eq. 4).
+
+    For every state ``s`` the scorer draws ``K = n_actions`` actions uniformly within the action space's bounds (not
+    from the policy: CAI measures what *any* action could change), predicts the Gaussian ``N_k`` of the target for
+    each, and returns ``CAI(s) = mean_k KL(N_k || (1/K) Σ_m N_m)``. States are processed in chunks of bounded memory
+    with one batched forward pass per chunk, under ``torch.inference_mode`` and with the model in eval mode (input
+    BatchNorm uses its running statistics, so a state's score does not depend on the other states in the batch); the
+    previous train/eval mode of every submodule is restored afterwards.
+
+    The model can be a :class:`~sb3_cai.influence.model.CAIModel` or any ``nn.Module`` with integer attributes
+    ``obs_dim`` and ``action_dim`` and ``forward(obs (B, obs_dim), action (B, action_dim)) -> (mean, var)`` of shape
+    (B, D) each. If it has ``forward_expanded(obs (N, obs_dim), actions (N, K, action_dim)) -> (N, K, D)`` tensors,
+    that faster path is used.
+
+    Scores are returned as ``float64`` NumPy arrays (computed in the model's dtype, usually float32), so that sums over
+    episodes and rankings downstream do not lose precision.
+
+    :param model: The forward model.
+    :param action_space: A bounded one-dimensional ``gymnasium.spaces.Box``; its bounds define the uniform actions.
+    :param n_actions: ``K``, the number of sampled actions per state (the paper uses 32; CAI is robust for 8 to 64).
+    :param seed: Seed of the scorer's own ``numpy.random.Generator``; the global NumPy RNG is never used, so scoring
+        does not disturb (and is not disturbed by) the RL algorithm's random state.
+    :param approx: KL estimate, see :func:`~sb3_cai.influence.kl.kl_to_mixture`; ``"var_prod"`` = ½(upper + lower).
+    :param chunk_size: States per forward pass; ``None`` picks one from :data:`DEFAULT_CHUNK_BYTES`.
+    :param device: Device for the computation; ``None`` uses the model's device. The model is not moved.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        action_space: spaces.Space,
+        n_actions: int = 32,
+        seed: int | None = None,
+        approx: KLApproximation = "var_prod",
+        chunk_size: int | None = None,
+        device: th.device | str | None = None,
+    ) -> None:
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        self.model = model
+        self.action_space = _check_box(action_space)
+        self.obs_dim = _model_dim(model, "obs_dim")
+        self.action_dim = _model_dim(model, "action_dim")
+        if self.action_space.shape[0] != self.action_dim:
+            raise ValueError(
+                f"action_space has {self.action_space.shape[0]} dimensions but model.action_dim is {self.action_dim}"
+            )
+        if not isinstance(n_actions, (int, np.integer)) or n_actions < 2:
+            raise ValueError(f"n_actions (K) must be an integer >= 2: the mixture needs several actions, got {n_actions!r}")
+        self.n_actions = int(n_actions)
+        if approx not in KL_APPROXIMATIONS:
+            raise ValueError(f"approx must be one of {KL_APPROXIMATIONS}, got {approx!r}")
+        self.approx: KLApproximation = approx
+        if chunk_size is not None and (not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1):
+            raise ValueError(f"chunk_size must be a positive integer or None, got {chunk_size!r}")
+        self._chunk_size = None if chunk_size is None else int(chunk_size)
+        model_device, self.dtype = _model_device_dtype(model)
+        self.device = th.device(device) if device is not None else model_device
+        self._rng = np.random.default_rng(seed)
+        self._low = self.action_space.low.astype(np.float64)
+        self._range = self.action_space.high.astype(np.float64) - self._low
+
+    @property
+    def chunk_size(self) -> int:
+        """States per batched forward pass (bounded memory)."""
+        if self._chunk_size is not None:
+            return self._chunk_size
+        widths = [m.out_features for m in self.model.modules() if isinstance(m, nn.Linear)] or [256]
+        bytes_per_state = 4 * self.n_actions * (3 * max(widths) + 8 * self.n_actions * 4)
+        return int(np.clip(DEFAULT_CHUNK_BYTES // bytes_per_state, _MIN_CHUNK, _MAX_CHUNK))
+
+    def sample_actions(self, n_states: int) -> np.ndarray:
+        """
+        Draw ``n_actions`` actions per state, uniformly within the action space's bounds, from the scorer's generator.
+
+        :param n_states: Number of states.
+        :return: Array of shape (n_states, n_actions, action_dim) in the action space's dtype.
+        """
+        if not isinstance(n_states, (int, np.integer)) or n_states < 0:
+            raise ValueError(f"n_states must be a non-negative integer, got {n_states!r}")
+        uniform = self._rng.random((int(n_states), self.n_actions, self.action_dim))
+        return (self._low + self._range * uniform).astype(self.action_space.dtype)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """
+        CAI score of every state.
+
+        :param obs: Raw observations (``obs["observation"]``, no goal) of shape (N, obs_dim).
+        :return: Scores of shape (N,), float64, each ``>= 0``.
+        """
+        obs = self._check_obs(obs)
+        return self._map_chunks(obs, lambda o, a: kl_to_mixture(*self._predict(o, a), self.approx, validate=False).mean(1))
+
+    def action_scores(self, obs: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+        """
+        Per-candidate contributions ``KL_k`` (the terms whose mean over ``k`` is CAI), for active exploration: the
+        candidate with the largest contribution is the action with the most influence.
+
+        :param obs: Observations of shape (N, obs_dim).
+        :param candidates: Candidate actions of shape (N, K, action_dim), K >= 2; they form each state's mixture.
+        :return: Contributions of shape (N, K), float64.
+        """
+        obs = self._check_obs(obs)
+        candidates = np.asarray(candidates)
+        expected = f"(N={obs.shape[0]}, K>=2, action_dim={self.action_dim})"
+        if candidates.ndim != 3 or candidates.shape[0] != obs.shape[0] or candidates.shape[2] != self.action_dim:
+            raise ValueError(f"candidates must have shape {expected}, got {candidates.shape}")
+        if candidates.shape[1] < 2:
+            raise ValueError(f"candidates need K >= 2 actions per state to form a mixture, got shape {candidates.shape}")
+        if not np.issubdtype(candidates.dtype, np.number) or not np.all(np.isfinite(candidates)):
+            raise ValueError("candidates contain non-finite or non-numeric values")
+        return self._map_chunks(
+            obs, lambda o, a: kl_to_mixture(*self._predict(o, a), self.approx, validate=False), candidates=candidates
+        )
+
+    def entropy(self, obs: np.ndarray) -> np.ndarray:
+        """
+        Predictive-entropy baseline: mean over ``n_actions`` uniform actions of the entropy of the predicted Gaussian.
+        It measures uncertainty, not influence (the influence-detection evaluation compares the two).
+
+        :param obs: Observations of shape (N, obs_dim).
+        :return: Entropies in nats, shape (N,), float64.
+        """
+        obs = self._check_obs(obs)
+        return self._map_chunks(obs, lambda o, a: gaussian_entropy(self._predict(o, a)[1]).mean(1))
+
+    def _check_obs(self, obs: np.ndarray) -> np.ndarray:
+        if isinstance(obs, th.Tensor):
+            obs = obs.detach().cpu().numpy()
+        obs = np.asarray(obs)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape (N, obs_dim={self.obs_dim}), got {obs.shape}")
+        if not np.issubdtype(obs.dtype, np.number):
+            raise TypeError(f"obs must be numeric, got dtype {obs.dtype}")
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("obs contains non-finite values (NaN or inf)")
+        return obs
+
+    def _map_chunks(
+        self,
+        obs: np.ndarray,
+        fn: Callable[[th.Tensor, th.Tensor], th.Tensor],
+        candidates: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Apply ``fn(obs, actions)`` chunk by chunk (fresh uniform actions unless candidates are given)."""
+        n_states = obs.shape[0]
+        out: np.ndarray | None = None
+        chunk = self.chunk_size
+        with module_mode(self.model, False), th.inference_mode(), parametrize.cached():
+            for start in range(0, n_states, chunk):
+                stop = min(start + chunk, n_states)
+                actions = self.sample_actions(stop - start) if candidates is None else candidates[start:stop]
+                obs_t = th.as_tensor(obs[start:stop], device=self.device).to(self.dtype)
+                actions_t = th.as_tensor(actions, device=self.device).to(self.dtype)
+                result = fn(obs_t, actions_t)
+                if not bool(th.isfinite(result).all()):
+                    raise ValueError("CAI computation produced non-finite values; check the model and the observations")
+                values = result.cpu().numpy().astype(np.float64)
+                if out is None:
+                    out = np.empty((n_states, *values.shape[1:]), dtype=np.float64)
+                out[start:stop] = values
+        if out is None:  # no states
+            out = np.empty((0,) if candidates is None else (0, candidates.shape[1]), dtype=np.float64)
+        return out
+
+    def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""
+        n_states, n_actions = actions.shape[:2]
+        forward_expanded = getattr(self.model, "forward_expanded", None)
+        if callable(forward_expanded):
+            mean, var = forward_expanded(obs, actions)
+        else:
+            flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(n_states * n_actions, -1)
+            mean, var = self.model(flat_obs, actions.reshape(n_states * n_actions, -1))
+            if mean.ndim != 2 or mean.shape != var.shape or mean.shape[0] != n_states * n_actions:
+                raise ValueError(
+                    f"model must return mean and var of shape (B={n_states * n_actions}, D) each, "
+                    f"got {tuple(mean.shape)} and {tuple(var.shape)}"
+                )
+            mean, var = mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
+        if mean.shape != var.shape or mean.ndim != 3 or mean.shape[:2] != (n_states, n_actions):
+            raise ValueError(
+                f"model must return mean and var of shape (N={n_states}, K={n_actions}, D) each, "
+                f"got {tuple(mean.shape)} and {tuple(var.shape)}"
+            )
+        if not bool(th.isfinite(mean).all()):
+            raise ValueError("model returned a non-finite mean (NaN or inf)")
+        if not bool(th.isfinite(var).all()) or not bool((var > 0).all()):
+            raise ValueError("model returned a non-finite or non-positive variance")
+        return mean, var

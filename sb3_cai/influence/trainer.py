@@ -1,0 +1,216 @@
+"""Fit the CAI forward model by Gaussian maximum likelihood, on arrays or on a replay buffer's transitions."""
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+from torch import nn
+
+from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_transition_indices, valid_transition_indices
+from sb3_cai.influence.model import gaussian_nll
+from sb3_cai.influence.utils import module_mode
+
+# Evaluation batch: large for speed, bounded for memory.
+_EVAL_BATCH = 16_384
+
+IndexSampler = Callable[[int], np.ndarray]
+
+
+def _as_2d(name: str, array: np.ndarray, width: int | None) -> np.ndarray:
+    array = np.asarray(array)
+    if array.ndim != 2 or (width is not None and array.shape[1] != width):
+        expected = f"(B, {width})" if width is not None else "(B, D)"
+        raise ValueError(f"{name} must have shape {expected}, got {array.shape}")
+    if not np.issubdtype(array.dtype, np.number):
+        raise TypeError(f"{name} must be numeric, got dtype {array.dtype}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains non-finite values (NaN or inf)")
+    return array
+
+
+class CAIModelTrainer:
+    """
+    Adam on the Gaussian NLL of ``target_scale · Δ achieved goal`` (paper Eq. 5), with the RL settings of Table S4.
+
+    Minibatches are drawn with replacement by the trainer's own seeded ``numpy.random.Generator`` (the global RNGs
+    are untouched, so training the model does not change the RL run's random stream). The model is in training mode
+    during a round (the input BatchNorm updates its running statistics) and is returned to its previous mode after.
+
+    :param model: A :class:`~sb3_cai.influence.model.CAIModel` (or any module with ``forward(obs, action)`` returning
+        ``(mean, var)``, attributes ``obs_dim``, ``action_dim``, and optionally ``target_scale``).
+    :param lr: Adam learning rate (8e-4 in the RL experiments, 3e-4 for offline 1D-Slide).
+    :param betas: Adam betas; ``β2 = 0.9`` (not the usual 0.999) follows the reference RL settings.
+    :param batch_size: Minibatch size (500 in RL); at least 2, because BatchNorm needs batch statistics.
+    :param device: Device to train on; ``None`` keeps the model where it is, otherwise the model is moved there.
+    :param seed: Seed of the minibatch sampler.
+    :param logger: Optional object with ``record(key, value)`` (e.g. an SB3 ``Logger``); each round records
+        ``cai_model/nll``, ``cai_model/mse`` and ``cai_model/n_updates``.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        lr: float = 8e-4,
+        betas: tuple[float, float] = (0.9, 0.9),
+        batch_size: int = 500,
+        device: th.device | str | None = None,
+        seed: int | None = None,
+        logger: Any | None = None,
+    ) -> None:
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
+            raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
+        if lr <= 0:
+            raise ValueError(f"lr must be positive, got {lr}")
+        if device is not None:
+            model.to(device)
+        self.model = model
+        params = list(model.parameters())
+        if not params:
+            raise ValueError("model has no parameters to train")
+        self.device = params[0].device
+        self.dtype = params[0].dtype
+        self.batch_size = int(batch_size)
+        self.optimizer = th.optim.Adam(params, lr=lr, betas=betas)
+        self.logger = logger
+        self.n_updates = 0
+        self._rng = np.random.default_rng(seed)
+        self.obs_dim: int = int(model.obs_dim)  # type: ignore[arg-type]
+        self.action_dim: int = int(model.action_dim)  # type: ignore[arg-type]
+        self.target_scale = float(getattr(model, "target_scale", 1.0))
+
+    def _tensors(self, obs: np.ndarray, actions: np.ndarray, delta_goal: np.ndarray) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        obs = _as_2d("obs", obs, self.obs_dim)
+        actions = _as_2d("actions", actions, self.action_dim)
+        delta_goal = _as_2d("delta_goal", delta_goal, getattr(self.model, "target_dim", None))
+        if not len(obs) == len(actions) == len(delta_goal):
+            raise ValueError(
+                f"obs, actions and delta_goal need the same length, got {len(obs)}, {len(actions)}, {len(delta_goal)}"
+            )
+        if len(obs) == 0:
+            raise ValueError("no training data (0 transitions)")
+
+        def to_tensor(array: np.ndarray) -> th.Tensor:
+            return th.as_tensor(array, device=self.device).to(self.dtype)
+
+        return to_tensor(obs), to_tensor(actions), to_tensor(delta_goal) * self.target_scale
+
+    def fit(self, obs: np.ndarray, actions: np.ndarray, delta_goal: np.ndarray, n_batches: int) -> dict[str, float]:
+        """
+        Run ``n_batches`` Adam steps on minibatches drawn uniformly (with replacement) from the given transitions.
+
+        :param obs: Observations ``obs["observation"]`` of shape (B, obs_dim).
+        :param actions: Actions of shape (B, action_dim).
+        :param delta_goal: ``achieved_goal_{t+1} − achieved_goal_t``, unscaled, shape (B, target_dim); the target is
+            ``model.target_scale * delta_goal``.
+        :param n_batches: Number of minibatches (gradient steps).
+        :return: ``{"nll": ..., "mse": ...}``, means over the round's minibatches (before each step), in the units of
+            the scaled target; MSE is averaged over target dimensions.
+        """
+        data = self._tensors(obs, actions, delta_goal)
+        n = len(data[0])
+        return self._fit(data, n_batches, lambda size: self._rng.integers(0, n, size=size))
+
+    def fit_replay_buffer(
+        self,
+        buffer: Any,
+        n_batches: int,
+        batch_size: int | None = None,
+        recent_fraction: float = 0.0,
+        recent_episodes: int = 100,
+    ) -> dict[str, float]:
+        """
+        Train on the valid transitions of an SB3 ``HerReplayBuffer`` (real transitions, no goal relabelling: the goal
+        is not a model input).
+
+        :param buffer: The replay buffer (see :mod:`sb3_cai.influence.buffer_data` for what is read).
+        :param n_batches: Number of minibatches.
+        :param batch_size: Minibatch size for this round; ``None`` uses the trainer's.
+        :param recent_fraction: Share of every minibatch drawn from the newest ``recent_episodes`` finished episodes
+            (0.25 in the reference schedule from episode 1200 on), the rest uniformly from all valid transitions.
+        :param recent_episodes: How many of the newest finished episodes, counted across envs, form the recent pool.
+        :return: ``{"nll": ..., "mse": ...}`` as in :meth:`fit`.
+        """
+        if not 0.0 <= recent_fraction <= 1.0:
+            raise ValueError(f"recent_fraction must be in [0, 1], got {recent_fraction}")
+        rows, envs = valid_transition_indices(buffer)
+        if len(rows) == 0:
+            raise ValueError("the replay buffer holds no finished episode yet: nothing to train on")
+        data = self._tensors(*gather_transitions(buffer, rows, envs))
+        batch_size = self.batch_size if batch_size is None else int(batch_size)
+        n_valid = len(rows)
+        n_recent = round(recent_fraction * batch_size)
+        if n_recent == 0:
+            return self._fit(data, n_batches, lambda size: self._rng.integers(0, n_valid, size=size), batch_size)
+
+        recent_rows, recent_envs = newest_episode_transition_indices(buffer, recent_episodes)
+        n_envs = np.asarray(buffer.ep_length).shape[1]
+        # np.nonzero lists valid transitions in flat order, so a recent transition's position in `data` is a search.
+        recent_positions = np.searchsorted(rows * n_envs + envs, recent_rows * n_envs + recent_envs)
+
+        def sample(size: int) -> np.ndarray:
+            uniform = self._rng.integers(0, n_valid, size=size - n_recent)
+            recent = recent_positions[self._rng.integers(0, len(recent_positions), size=n_recent)]
+            return np.concatenate([uniform, recent])
+
+        return self._fit(data, n_batches, sample, batch_size)
+
+    def _fit(
+        self,
+        data: tuple[th.Tensor, th.Tensor, th.Tensor],
+        n_batches: int,
+        sample: IndexSampler,
+        batch_size: int | None = None,
+    ) -> dict[str, float]:
+        if not isinstance(n_batches, (int, np.integer)) or n_batches < 1:
+            raise ValueError(f"n_batches must be a positive integer, got {n_batches!r}")
+        batch_size = self.batch_size if batch_size is None else batch_size
+        if batch_size < 2:
+            raise ValueError(f"batch_size must be >= 2 (BatchNorm needs batch statistics), got {batch_size}")
+        obs, actions, target = data
+        nll_sum = th.zeros((), device=self.device, dtype=th.float64)
+        mse_sum = th.zeros((), device=self.device, dtype=th.float64)
+        with module_mode(self.model, True):
+            for _ in range(int(n_batches)):
+                index = th.as_tensor(sample(batch_size), device=self.device)
+                mean, var = self.model(obs[index], actions[index])
+                loss = gaussian_nll(mean, var, target[index])
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                nll_sum += loss.detach()
+                mse_sum += ((mean.detach() - target[index]) ** 2).mean()
+        self.n_updates += int(n_batches)
+        metrics = {"nll": float(nll_sum) / n_batches, "mse": float(mse_sum) / n_batches}
+        if not all(np.isfinite(list(metrics.values()))):
+            raise RuntimeError(f"model training diverged (non-finite loss {metrics}); lower lr or check the data")
+        self._log(metrics)
+        return metrics
+
+    @th.no_grad()
+    def evaluate(self, obs: np.ndarray, actions: np.ndarray, delta_goal: np.ndarray) -> dict[str, float]:
+        """
+        NLL and MSE of the model on the given transitions, in eval mode (running BatchNorm statistics).
+
+        :param obs: Observations of shape (B, obs_dim).
+        :param actions: Actions of shape (B, action_dim).
+        :param delta_goal: Unscaled change of the achieved goal, shape (B, target_dim).
+        :return: ``{"nll": ..., "mse": ...}``, means over all transitions, in the units of the scaled target.
+        """
+        obs_t, actions_t, target = self._tensors(obs, actions, delta_goal)
+        nll_sum, mse_sum = 0.0, 0.0
+        with module_mode(self.model, False):
+            for start in range(0, len(obs_t), _EVAL_BATCH):
+                part = slice(start, start + _EVAL_BATCH)
+                mean, var = self.model(obs_t[part], actions_t[part])
+                count = len(mean)
+                nll_sum += float(gaussian_nll(mean, var, target[part])) * count
+                mse_sum += float(((mean - target[part]) ** 2).mean()) * count
+        return {"nll": nll_sum / len(obs_t), "mse": mse_sum / len(obs_t)}
+
+    def _log(self, metrics: dict[str, float]) -> None:
+        if self.logger is None:
+            return
+        for key, value in metrics.items():
+            self.logger.record(f"cai_model/{key}", value)
+        self.logger.record("cai_model/n_updates", self.n_updates)
