@@ -125,7 +125,13 @@ def simulate_batch(states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray,
     actions = actions.reshape(n_states)
     if not np.all(np.isfinite(actions)):
         raise ValueError("actions must be finite")
-    actions = np.clip(actions, -1.0, 1.0)
+    return _simulate_unchecked(states, actions)
+
+
+def _simulate_unchecked(states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`simulate_batch` on validated (N, 4) float64 states and (N,) finite float64 actions."""
+    # np.minimum/np.maximum rather than np.clip: same values, much less overhead on the tiny arrays of a step.
+    actions = np.minimum(np.maximum(actions, -1.0), 1.0)
 
     agent_pos = states[:, AGENT_POS]
     agent_vel = states[:, AGENT_VEL]
@@ -133,7 +139,7 @@ def simulate_batch(states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray,
     obj_vel = states[:, OBJECT_VEL]
 
     # 1-2: the agent accelerates and moves.
-    agent_vel = np.clip(agent_vel + actions * ACTION_SCALE / AGENT_MASS * DT, -MAX_AGENT_SPEED, MAX_AGENT_SPEED)
+    agent_vel = np.minimum(np.maximum(agent_vel + actions * ACTION_SCALE / AGENT_MASS * DT, -MAX_AGENT_SPEED), MAX_AGENT_SPEED)
     new_agent_pos = agent_pos + agent_vel * DT
 
     # 3: contact, judged from the side the agent was on; the agent is placed against the object and stopped.
@@ -151,12 +157,12 @@ def simulate_batch(states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray,
     # 5: the object moves and stops at the end of the world.
     new_obj_pos = obj_pos + obj_vel * DT
     obj_stopped = (new_obj_pos >= WORLD_HIGH) | (new_obj_pos <= WORLD_LOW)
-    new_obj_pos = np.clip(new_obj_pos, WORLD_LOW, WORLD_HIGH)
+    new_obj_pos = np.minimum(np.maximum(new_obj_pos, WORLD_LOW), WORLD_HIGH)
     obj_vel = np.where(obj_stopped, 0.0, obj_vel)
 
     # 6: the agent stops at the wall (and at -5); it never gets past the wall.
     agent_stopped = (new_agent_pos >= WALL_X) | (new_agent_pos <= WORLD_LOW)
-    new_agent_pos = np.clip(new_agent_pos, WORLD_LOW, WALL_X)
+    new_agent_pos = np.minimum(np.maximum(new_agent_pos, WORLD_LOW), WALL_X)
     agent_vel = np.where(agent_stopped, 0.0, agent_vel)
 
     next_states = np.stack([new_agent_pos, agent_vel, new_obj_pos, obj_vel], axis=1)
@@ -182,10 +188,13 @@ def has_influence_batch(states: np.ndarray) -> np.ndarray:
     """
     states = _as_states(states)
     n_states = states.shape[0]
-    pushed, _ = simulate_batch(states, np.ones(n_states))
-    pulled, _ = simulate_batch(states, -np.ones(n_states))
-    object_slice = slice(OBJECT_POS, OBJECT_VEL + 1)
-    return np.any(pushed[:, object_slice] != pulled[:, object_slice], axis=1)
+    extremes, _ = _simulate_unchecked(np.concatenate([states, states]), np.repeat([1.0, -1.0], n_states))
+    return _differs(extremes[:n_states], extremes[n_states:])
+
+
+def _differs(pushed: np.ndarray, pulled: np.ndarray) -> np.ndarray:
+    """Whether the object's next state (position or velocity) differs between two (N, 4) batches of next states."""
+    return (pushed[:, OBJECT_POS] != pulled[:, OBJECT_POS]) | (pushed[:, OBJECT_VEL] != pulled[:, OBJECT_VEL])
 
 
 def has_influence(state: np.ndarray) -> bool:
@@ -344,8 +353,10 @@ class OneDSlideEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             of the registered env truncates), info with ``is_success``, ``has_influence`` and ``is_contact``.
         """
         value = _as_action(action)
-        influence = has_influence(self._state)
-        self._state, is_contact = simulate(self._state, value)
+        # One batched simulation: the two counterfactual extremes (the label of the current state) and the real step.
+        next_states, contacts = _simulate_unchecked(np.tile(self._state, (3, 1)), np.array([1.0, -1.0, value]))
+        influence = bool(_differs(next_states[0:1], next_states[1:2])[0])
+        self._state, is_contact = next_states[2].copy(), bool(contacts[2])
         obs = self._get_obs()
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], None))
         info = {"is_success": reward == 0.0, "has_influence": influence, "is_contact": is_contact}
