@@ -1,0 +1,633 @@
+"""SB3 callbacks that run CAI inside ``learn()``: model training and rescoring, and active action selection.
+
+- :class:`CAIModelTrainingCallback` owns the forward model, its trainer and the scorer; it trains the model from the
+  replay buffer on the paper's schedule (:class:`~sb3_cai.schedule.CAITrainingSchedule`), rescores the buffer after
+  each round, hands the scorer to the buffer (new episodes are scored when stored) and logs ``cai/*`` metrics.
+- :class:`ActiveExplorationCallback` executes, with probability ε per env, the candidate action with the largest
+  per-action CAI contribution (and optionally a uniform random action with its own ε), through an instance-level
+  hook that ``model.save()`` never sees (:mod:`sb3_cai.exploration`).
+
+Both work with their defaults in one list, ``callback=[CAIModelTrainingCallback(), ActiveExplorationCallback()]``:
+the exploration callback finds the scorer on ``model.replay_buffer.score_fn`` once the first round has attached it.
+"""
+
+import os
+import time
+from collections import deque
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.exploration import SampleActionHook
+from sb3_cai.influence import buffer_data
+from sb3_cai.influence.model import CAIModel
+from sb3_cai.influence.scorer import CAIScorer
+from sb3_cai.influence.trainer import CAIModelTrainer
+from sb3_cai.schedule import CAITrainingSchedule
+
+__all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIModelTrainingCallback"]
+
+#: Version of the file written by :meth:`CAIModelTrainingCallback.save`.
+_STATE_FORMAT = 1
+
+
+@runtime_checkable
+class ActionScorer(Protocol):
+    """What active exploration needs from a scorer (``CAIScorer`` satisfies it)."""
+
+    def sample_actions(self, n_states: int) -> np.ndarray: ...
+
+    def action_scores(self, obs: np.ndarray, candidates: np.ndarray) -> np.ndarray: ...
+
+
+def _raw_observation(model: OffPolicyAlgorithm) -> np.ndarray:
+    """
+    The unnormalized ``observation`` entry of the current observation of every env (the state the next action is
+    taken from): ``_last_original_obs`` under ``VecNormalize`` (SB3 keeps the raw one there), else ``_last_obs``.
+    The forward model is trained on raw buffer observations, so it must score raw ones too.
+    """
+    obs = model._last_original_obs if model._vec_normalize_env is not None else model._last_obs
+    assert isinstance(obs, dict), "CAI needs a Dict observation with an 'observation' entry"
+    return np.asarray(obs["observation"], dtype=np.float32).reshape(model.n_envs, -1)
+
+
+class CAIModelTrainingCallback(BaseCallback):
+    """
+    Trains the CAI forward model from the replay buffer on a schedule and rescores the buffer after each round.
+
+    The model is built from the env on the first ``learn()`` unless one is given (or loaded with :meth:`load`):
+    ``obs_dim`` from ``observation_space["observation"]``, ``action_dim`` from the action space and ``target_dim`` from
+    ``achieved_goal``. Actions are the buffer's scaled actions in [-1, 1], so the scorer's candidates are drawn from
+    ``Box(-1, 1)`` (the executed action is unscaled from them), which equals the env's space on Fetch and 1D-Slide.
+
+    Episodes are counted over all envs from ``dones`` in ``_on_step``; a round fires in ``_on_rollout_end`` (after SB3
+    stored the rollout's transitions, before the agent's ``train()``), so the episode that triggered it is in the buffer.
+    After the first round the scorer is attached to the buffer (``buffer.set_score_fn``): new episodes are then scored
+    when stored, and :class:`ActiveExplorationCallback` finds it there. Before it, the buffer samples uniformly.
+
+    Logged under ``cai/`` (SB3 logger, so TensorBoard shows them): ``model_nll``, ``model_mse`` (train),
+    ``val_nll``/``val_mse`` (with early stopping), ``n_batches``, ``round``, ``episodes``, ``train_seconds``,
+    ``rescore_seconds``, ``n_rescored``, ``score_mean``/``score_p50``/``score_p90``/``score_p99``/``score_max``,
+    ``priority_top1pct_share`` (sampling mass of the top 1 % episodes), ``roc_auc``/``average_precision`` (where infos
+    carry ``label_key``), and TensorBoard histograms ``score_hist``/``priority_hist``.
+
+    :param cai_model: forward model to train; built from the env when ``None`` (``model`` is SB3's algorithm here)
+    :param scorer: scorer over ``cai_model``; built when ``None`` (``n_actions`` uniform candidates)
+    :param trainer: trainer of ``cai_model``; built when ``None`` (``trainer_kwargs``)
+    :param schedule: when and how much to train; the paper's when ``None``
+    :param model_kwargs: architecture arguments of a built :class:`~sb3_cai.influence.model.CAIModel`
+        (``hidden_sizes``, ``activation``, ...)
+    :param target_scale: factor on Δ achieved goal (50 on Fetch, 1 on 1D-Slide), for a built model
+    :param n_actions: K, candidates per state in the CAI estimate of a built scorer
+    :param learning_rate: Adam learning rate of a built trainer (8e-4, the paper's)
+    :param trainer_kwargs: other arguments of a built :class:`~sb3_cai.influence.trainer.CAIModelTrainer`
+        (``betas``, ...); the minibatch size comes from the schedule
+    :param early_stopping: stop a round early when the validation NLL (on ``validation_size`` transitions of
+        held-out episodes, evaluated every ``validation_every`` minibatches) has not improved by ``min_delta`` for
+        ``patience`` checks. Off by default (the paper trains the full round); see ``docs/performance.md``
+    :param validation_size: transitions in the validation slice
+    :param validation_every: minibatches between validation checks
+    :param patience: checks without improvement before stopping
+    :param min_delta: improvement of the validation NLL that counts
+    :param holdout_every: with early stopping, every ``holdout_every``-th finished episode is held out of training
+        (for good, so that the validation NLL measures generalization); 20 keeps 5 % of the data aside
+    :param rescore_newest_only: rescore only the newest this many episodes after a round, except every
+        ``full_rescore_every`` episodes (and on the first round) when the whole buffer is rescored; ``None``: always
+        rescore everything (the paper). The supplementary reports newest 1,000 / full every 1,000 at small loss
+    :param full_rescore_every: episodes between full rescores when ``rescore_newest_only`` is set
+    :param label_key: info key of a ground-truth "agent has influence in s_t" label for the online ROC-AUC
+    :param label_window: how many recent labelled states are kept and scored after each round
+    :param log_histograms: record score and priority histograms (TensorBoard only)
+    :param device: torch device of a built model/scorer/trainer (``None``: theirs)
+    :param seed: seed of a built scorer and trainer
+    :param verbose: 1 prints one line per round
+    """
+
+    def __init__(
+        self,
+        cai_model: CAIModel | None = None,
+        scorer: CAIScorer | None = None,
+        trainer: CAIModelTrainer | None = None,
+        schedule: CAITrainingSchedule | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        target_scale: float = 1.0,
+        n_actions: int = 32,
+        learning_rate: float = 8e-4,
+        trainer_kwargs: dict[str, Any] | None = None,
+        early_stopping: bool = False,
+        validation_size: int = 5_000,
+        validation_every: int = 1_000,
+        patience: int = 2,
+        min_delta: float = 0.01,
+        holdout_every: int = 20,
+        rescore_newest_only: int | None = None,
+        full_rescore_every: int = 1_000,
+        label_key: str = "has_influence",
+        label_window: int = 10_000,
+        log_histograms: bool = True,
+        device: str | th.device | None = None,
+        seed: int | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if scorer is not None and cai_model is None:
+            cai_model = scorer.model  # type: ignore[assignment]
+        if trainer is not None and cai_model is None:
+            cai_model = trainer.model  # type: ignore[assignment]
+        self.cai_model = cai_model
+        self.scorer = scorer
+        self.trainer = trainer
+        self.schedule = schedule if schedule is not None else CAITrainingSchedule.paper()
+        self.model_kwargs = dict(model_kwargs or {})
+        self.target_scale = float(target_scale)
+        self.n_actions = int(n_actions)
+        self.learning_rate = float(learning_rate)
+        self.trainer_kwargs = dict(trainer_kwargs or {})
+        self.early_stopping = early_stopping
+        self.validation_size = int(validation_size)
+        self.validation_every = int(validation_every)
+        self.patience = int(patience)
+        self.min_delta = float(min_delta)
+        if holdout_every < 2:
+            raise ValueError(f"holdout_every must be >= 2, got {holdout_every}")
+        self.holdout_every = int(holdout_every)
+        self._rng = np.random.default_rng(seed)
+        self.rescore_newest_only = rescore_newest_only
+        self.full_rescore_every = int(full_rescore_every)
+        self.label_key = label_key
+        self.log_histograms = log_histograms
+        self.device = device
+        self.seed = seed
+
+        #: Finished episodes seen (over all envs, across ``learn()`` calls and resumes).
+        self.n_episodes = 0
+        #: Training rounds done (0: the model is untrained and not attached to the buffer).
+        self.n_rounds = 0
+        #: Episode count at the last full rescore (for ``rescore_newest_only``).
+        self.last_full_rescore_episodes = 0
+        #: Cumulative seconds spent training the model and rescoring (for overhead measurements).
+        self.train_seconds = 0.0
+        self.rescore_seconds = 0.0
+        #: Metrics of the last round (the values logged under ``cai/``).
+        self.last_round_metrics: dict[str, float] = {}
+        self._episodes_at_last_check = 0
+        self._pending_optimizer_state: dict[str, Any] | None = None
+        self._labelled_obs: deque[np.ndarray] = deque(maxlen=label_window)
+        self._labels: deque[bool] = deque(maxlen=label_window)
+
+    # ------------------------------------------------------------------ setup
+
+    @property
+    def buffer(self) -> CAIHerReplayBuffer:
+        """The algorithm's replay buffer (checked to be a :class:`~sb3_cai.buffers.CAIHerReplayBuffer`)."""
+        buffer = getattr(self.model, "replay_buffer", None)
+        if not isinstance(buffer, CAIHerReplayBuffer):
+            raise TypeError(
+                f"{type(self).__name__} needs the model's replay buffer to be a CAIHerReplayBuffer "
+                f"(pass replay_buffer_class=CAIHerReplayBuffer), got {type(buffer).__name__}"
+            )
+        return buffer
+
+    def _check_spaces(self) -> tuple[int, int, int]:
+        obs_space = self.model.observation_space
+        if not isinstance(obs_space, spaces.Dict) or not {"observation", "achieved_goal"} <= set(obs_space.spaces):
+            raise TypeError(
+                f"{type(self).__name__} needs a Dict observation space with 'observation' and 'achieved_goal' entries "
+                f"(a goal-conditioned env), got {obs_space}"
+            )
+        action_space = self.model.action_space
+        if not isinstance(action_space, spaces.Box):
+            raise TypeError(f"CAI needs a continuous (Box) action space, got {action_space}")
+        obs_dim = int(np.prod(obs_space["observation"].shape))  # type: ignore[arg-type]
+        target_dim = int(np.prod(obs_space["achieved_goal"].shape))  # type: ignore[arg-type]
+        action_dim = int(np.prod(action_space.shape))
+        return obs_dim, action_dim, target_dim
+
+    def build(self) -> None:
+        """Create whatever of model, scorer and trainer is missing (called on ``learn()``; needs ``self.model``)."""
+        obs_dim, action_dim, target_dim = self._check_spaces()
+        if self.cai_model is None:
+            kwargs = {"target_scale": self.target_scale, **self.model_kwargs}
+            self.cai_model = CAIModel(obs_dim, action_dim, target_dim, **kwargs)
+            if self.device is not None:
+                self.cai_model.to(self.device)
+        dims = (self.cai_model.obs_dim, self.cai_model.action_dim, self.cai_model.target_dim)
+        if dims != (obs_dim, action_dim, target_dim):
+            raise ValueError(
+                f"The CAI model's (obs_dim, action_dim, target_dim) = {dims} do not match the env's "
+                f"{(obs_dim, action_dim, target_dim)}"
+            )
+        if self.scorer is None:
+            # Candidates live in the buffer's scaled action space, the space the model is trained on.
+            unit_box = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
+            self.scorer = CAIScorer(self.cai_model, unit_box, n_actions=self.n_actions, seed=self.seed, device=self.device)
+        if self.trainer is None:
+            kwargs = {"lr": self.learning_rate, "batch_size": self.schedule.batch_size, **self.trainer_kwargs}
+            self.trainer = CAIModelTrainer(self.cai_model, device=self.device, seed=self.seed, **kwargs)
+            if self._pending_optimizer_state is not None:
+                self.trainer.optimizer.load_state_dict(self._pending_optimizer_state)
+        self._pending_optimizer_state = None
+
+    def _init_callback(self) -> None:
+        _ = self.buffer  # fail early with a clear message
+        self.build()
+
+    def _on_training_start(self) -> None:
+        self._episodes_at_last_check = self.n_episodes
+        if self.n_rounds > 0:
+            # Resumed (or a second learn()): the model is trained, so the buffer scores with it.
+            assert self.scorer is not None
+            buffer = self.buffer
+            buffer.set_score_fn(self.scorer)
+            if buffer.n_episodes > 0 and not buffer.has_scores:
+                self._timed_rescore(full=True)
+
+    # ------------------------------------------------------------------ per step
+
+    def _on_step(self) -> bool:
+        dones = self.locals.get("dones")
+        if dones is not None:
+            self.n_episodes += int(np.sum(dones))
+        infos = self.locals.get("infos")
+        if infos and any(self.label_key in info for info in infos):
+            # Still the step's start state: SB3 updates _last_obs after on_step (in _store_transition).
+            obs = _raw_observation(self.model)  # type: ignore[arg-type]
+            for i, info in enumerate(infos):
+                if self.label_key in info:
+                    self._labelled_obs.append(obs[i].copy())
+                    self._labels.append(bool(info[self.label_key]))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        before, self._episodes_at_last_check = self._episodes_at_last_check, self.n_episodes
+        if self.schedule.round_due(before, self.n_episodes):
+            self.train_round()
+
+    # ------------------------------------------------------------------ rounds
+
+    def train_round(self) -> dict[str, float]:
+        """
+        Run one training round for the current episode count (as the schedule says), then rescore and log.
+        Called by the callback itself; public so that a round can be forced (e.g. after loading a buffer).
+
+        :return: the round's metrics (also in :attr:`last_round_metrics`); empty when the schedule says no training
+        """
+        assert self.trainer is not None and self.scorer is not None
+        episode_index = max(self.n_episodes - 1, 0)
+        n_batches = self.schedule.n_batches(episode_index)
+        if n_batches == 0:
+            return {}
+        recent_fraction = self.schedule.recent_fraction(episode_index)
+        buffer = self.buffer
+        start = time.perf_counter()
+        fit = self._fit(buffer, n_batches, recent_fraction)
+        train_seconds = time.perf_counter() - start
+        self.train_seconds += train_seconds
+        self.n_rounds += 1
+
+        buffer.set_score_fn(self.scorer)
+        full = (
+            self.rescore_newest_only is None
+            or self.n_rounds == 1
+            or self.n_episodes - self.last_full_rescore_episodes >= self.full_rescore_every
+        )
+        n_rescored, rescore_seconds = self._timed_rescore(full=full)
+
+        metrics: dict[str, float] = {
+            "round": float(self.n_rounds),
+            "episodes": float(self.n_episodes),
+            "train_seconds": train_seconds,
+            "rescore_seconds": rescore_seconds,
+            "n_rescored": float(n_rescored),
+            **{k: float(v) for k, v in fit.items()},
+        }
+        metrics.update(self._score_metrics(buffer))
+        metrics.update(self._label_metrics())
+        self.last_round_metrics = metrics
+        for key, value in metrics.items():
+            self.logger.record(f"cai/{key}", value)
+        if self.verbose >= 1:
+            print(
+                f"CAI round {self.n_rounds} at episode {episode_index}: {fit.get('n_batches', n_batches):.0f} batches, "
+                f"nll {metrics.get('model_nll', float('nan')):.3f}, train {train_seconds:.1f}s, rescore {rescore_seconds:.1f}s"
+            )
+        return metrics
+
+    def _fit(self, buffer: CAIHerReplayBuffer, n_batches: int, recent_fraction: float) -> dict[str, float]:
+        assert self.trainer is not None
+        if not self.early_stopping:
+            result = self.trainer.fit_replay_buffer(
+                buffer,
+                n_batches,
+                batch_size=self.schedule.batch_size,
+                recent_fraction=recent_fraction,
+                recent_episodes=self.schedule.recent_episodes,
+            )
+            return {"model_nll": result["nll"], "model_mse": result["mse"], "n_batches": float(n_batches)}
+        return self._fit_early_stopping(buffer, n_batches, recent_fraction)
+
+    def _fit_early_stopping(self, buffer: CAIHerReplayBuffer, n_batches: int, recent_fraction: float) -> dict[str, float]:
+        """
+        Train in chunks of ``validation_every`` minibatches and stop once the NLL on held-out episodes stops improving.
+
+        Held-out episodes are those whose finishing number is a multiple of ``holdout_every`` (stable across rounds, so
+        they are never trained on); the newest ``validation_size`` of their transitions form the validation slice.
+        Minibatches keep the schedule's mixture (``recent_fraction`` from the newest ``recent_episodes`` episodes):
+        each chunk's ``validation_every × batch_size`` indices are drawn from it and the trainer resamples minibatches
+        uniformly from that draw, so every sample still follows the mixture.
+        """
+        assert self.trainer is not None
+        table = buffer.episode_scores()  # oldest first
+        held_out = table.episode_ids % self.holdout_every == 0
+        if held_out.all() or not held_out.any():
+            held_out = np.zeros_like(held_out)
+            held_out[-1] = len(held_out) > 1  # fall back to the newest episode when the rule selects none / all
+        rows, envs = _episode_transitions(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
+        episode_of = np.repeat(np.arange(len(table.lengths)), table.lengths)
+        obs, actions, delta = buffer_data.gather_transitions(buffer, rows, envs)
+        val_mask = held_out[episode_of]
+        val_positions = np.flatnonzero(val_mask)[-self.validation_size :]
+        train_positions = np.flatnonzero(~val_mask)
+        # The recent pool: training transitions of the newest `recent_episodes` episodes (the table is oldest first).
+        recent_cut = max(len(table.lengths) - self.schedule.recent_episodes, 0)
+        recent_positions = train_positions[episode_of[train_positions] >= recent_cut]
+        val = (obs[val_positions], actions[val_positions], delta[val_positions])
+
+        batch = self.trainer.batch_size
+        n_recent = round(recent_fraction * batch) if len(recent_positions) > 0 else 0
+        best, bad_checks, done = np.inf, 0, 0
+        result: dict[str, float] = {}
+        val_result: dict[str, float] = {}
+        while done < n_batches:
+            chunk = min(self.validation_every, n_batches - done)
+            size = chunk * batch
+            picks = [train_positions[self._rng.integers(0, len(train_positions), size=size - chunk * n_recent)]]
+            if n_recent > 0:
+                picks.append(recent_positions[self._rng.integers(0, len(recent_positions), size=chunk * n_recent)])
+            index = np.concatenate(picks)
+            result = self.trainer.fit(obs[index], actions[index], delta[index], chunk)
+            done += chunk
+            val_result = self.trainer.evaluate(*val)
+            if val_result["nll"] < best - self.min_delta:
+                best, bad_checks = val_result["nll"], 0
+            else:
+                bad_checks += 1
+                if bad_checks >= self.patience:
+                    break
+        return {
+            "model_nll": result["nll"],
+            "model_mse": result["mse"],
+            "val_nll": val_result["nll"],
+            "val_mse": val_result["mse"],
+            "n_batches": float(done),
+        }
+
+    def _timed_rescore(self, full: bool) -> tuple[int, float]:
+        start = time.perf_counter()
+        buffer = self.buffer
+        if full:
+            n = buffer.rescore(self.scorer)
+            self.last_full_rescore_episodes = self.n_episodes
+        else:
+            n = buffer.rescore(self.scorer, newest_episodes=self.rescore_newest_only)
+        seconds = time.perf_counter() - start
+        self.rescore_seconds += seconds
+        return int(n), seconds
+
+    def _score_metrics(self, buffer: CAIHerReplayBuffer) -> dict[str, float]:
+        metrics = {key: float(value) for key, value in buffer.score_stats().items() if np.isfinite(value)}
+        if self.log_histograms:
+            exclude = ("stdout", "log", "json", "csv")
+            scores = np.asarray(buffer.transition_scores)[buffer.ep_length > 0]
+            scores = scores[np.isfinite(scores)]
+            if scores.size > 0:
+                self.logger.record("cai/score_hist", th.as_tensor(scores), exclude=exclude)
+            priorities = np.asarray(buffer.episode_priorities())
+            if priorities.size > 0:
+                self.logger.record("cai/priority_hist", th.as_tensor(np.array(priorities)), exclude=exclude)
+        return metrics
+
+    def _label_metrics(self) -> dict[str, float]:
+        labels = np.asarray(self._labels, dtype=bool)
+        if labels.size == 0 or labels.all() or not labels.any():
+            return {}  # ROC-AUC and AP need both classes
+        from sklearn.metrics import average_precision_score, roc_auc_score
+
+        assert self.scorer is not None
+        scores = np.asarray(self.scorer(np.stack(self._labelled_obs)), dtype=np.float64)
+        return {
+            "roc_auc": float(roc_auc_score(labels, scores)),
+            "average_precision": float(average_precision_score(labels, scores)),
+        }
+
+    # ------------------------------------------------------------------ persistence
+
+    def save(self, path: str | os.PathLike) -> None:
+        """
+        Write what resuming needs next to the SB3 zip (e.g. ``run/model.zip`` + ``run/cai_model.pt``): the model's
+        constructor arguments and weights (BatchNorm statistics included), the optimizer state, the schedule and the
+        position in it (episode counter, rounds, last full rescore). The replay buffer (with its scores) is saved by
+        SB3's ``model.save_replay_buffer``.
+
+        :param path: file to write (``torch.save`` format, loadable with ``weights_only=True``)
+        """
+        if self.cai_model is None:
+            raise RuntimeError("Nothing to save: the CAI model is built on the first learn() (or pass cai_model=...)")
+        optimizer = getattr(self.trainer, "optimizer", None)
+        state = {
+            "format": _STATE_FORMAT,
+            "model_kwargs": self.cai_model.get_constructor_kwargs(),
+            "model_state": self.cai_model.state_dict(),
+            "optimizer_state": optimizer.state_dict() if optimizer is not None else self._pending_optimizer_state,
+            "schedule": self.schedule.to_dict(),
+            "counters": {
+                "n_episodes": self.n_episodes,
+                "n_rounds": self.n_rounds,
+                "last_full_rescore_episodes": self.last_full_rescore_episodes,
+                "train_seconds": self.train_seconds,
+                "rescore_seconds": self.rescore_seconds,
+            },
+        }
+        th.save(state, path)
+
+    def load(self, path: str | os.PathLike, load_schedule: bool = True) -> "CAIModelTrainingCallback":
+        """
+        Restore a file written by :meth:`save` into this callback, replacing its model (a fresh model, scorer and
+        trainer are built on the next ``learn()``, the optimizer state restored into the trainer). Training then
+        continues from the saved episode counter with the saved weights.
+
+        :param path: file written by :meth:`save`
+        :param load_schedule: also restore the saved schedule (else keep this callback's)
+        :return: this callback
+        """
+        state = th.load(path, map_location="cpu", weights_only=True)
+        if state.get("format") != _STATE_FORMAT:
+            raise ValueError(f"{path} is not a CAIModelTrainingCallback state file (format {state.get('format')!r})")
+        model = CAIModel.from_kwargs(state["model_kwargs"])
+        model.load_state_dict(state["model_state"])
+        if self.device is not None:
+            model.to(self.device)
+        self.cai_model, self.scorer, self.trainer = model, None, None
+        self._pending_optimizer_state = state["optimizer_state"]
+        if load_schedule:
+            self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
+        counters = state["counters"]
+        self.n_episodes = int(counters["n_episodes"])
+        self.n_rounds = int(counters["n_rounds"])
+        self.last_full_rescore_episodes = int(counters["last_full_rescore_episodes"])
+        self.train_seconds = float(counters["train_seconds"])
+        self.rescore_seconds = float(counters["rescore_seconds"])
+        self._episodes_at_last_check = self.n_episodes
+        return self
+
+
+def _episode_transitions(
+    start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray, buffer_size: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Storage ``(rows, envs)`` of every transition of the given episodes, episode after episode, in time order."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    offsets = np.arange(int(lengths.sum()), dtype=np.int64) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    rows = (np.repeat(np.asarray(start_rows, dtype=np.int64), lengths) + offsets) % buffer_size
+    return rows, np.repeat(np.asarray(env_indices, dtype=np.int64), lengths)
+
+
+class ActiveExplorationCallback(BaseCallback):
+    """
+    During training, replaces the policy's action per env with probability ``eps`` by the candidate with the largest
+    per-action CAI contribution, and with probability ``random_eps`` by a uniform random action (spec §3, "Active
+    action selection"). One uniform draw per env and step from the callback's own generator decides: ``u < eps`` is
+    active, ``eps <= u < eps + random_eps`` random, else the policy's action (with SB3's action noise, which thus
+    applies to policy actions only). Warm-up steps (``num_timesteps < learning_starts``) are SB3's uniform ones.
+
+    Candidates: ``n_candidates`` uniform actions in the scaled space [-1, 1] (the space the model is trained on),
+    drawn by the scorer (``scorer.sample_actions``) when ``n_candidates`` is ``None``, else by this callback's
+    generator; the state is the raw ``observation`` (``_last_original_obs`` under ``VecNormalize``). The replay
+    buffer stores the executed action. ``predict()`` and evaluation are untouched.
+
+    The scorer is ``scorer`` when given, else ``model.replay_buffer.score_fn`` once it is set (by
+    :class:`CAIModelTrainingCallback` after its first round); until then active slots keep the policy's action.
+    With ``eps=0`` no scorer is needed: ``ActiveExplorationCallback(eps=0.0, random_eps=0.3)`` is the paper's random
+    ε for DDPG, which SB3 lacks.
+
+    The hook lives on the model instance only while ``learn()`` runs and is excluded from ``model.save()``
+    (see :mod:`sb3_cai.exploration`): checkpoints taken during training are plain SB3 zips.
+
+    Logged: ``cai/active_action_share`` and ``cai/random_action_share`` (means over post-warm-up env steps).
+
+    :param eps: probability of an active (CAI-argmax) action per env and step
+    :param random_eps: probability of a uniform random action per env and step (``eps + random_eps <= 1``)
+    :param scorer: object with ``sample_actions`` and ``action_scores`` (a :class:`~sb3_cai.influence.scorer.CAIScorer`);
+        ``None``: found on the replay buffer
+    :param n_candidates: K candidates per active decision; ``None``: the scorer's own ``sample_actions`` (its K)
+    :param seed: seed of the callback's generator (Bernoulli draws, random actions, own candidates)
+    :param verbose: verbosity level
+    """
+
+    def __init__(
+        self,
+        eps: float = 0.3,
+        random_eps: float = 0.0,
+        scorer: ActionScorer | None = None,
+        n_candidates: int | None = None,
+        seed: int | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if not (0.0 <= eps <= 1.0 and 0.0 <= random_eps <= 1.0 and eps + random_eps <= 1.0 + 1e-12):
+            raise ValueError(f"Need 0 <= eps, random_eps and eps + random_eps <= 1, got eps={eps}, random_eps={random_eps}")
+        if n_candidates is not None and n_candidates < 1:
+            raise ValueError(f"n_candidates must be >= 1, got {n_candidates}")
+        self.eps = float(eps)
+        self.random_eps = float(random_eps)
+        self.scorer = scorer
+        self.n_candidates = n_candidates
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self._hook: SampleActionHook | None = None
+        #: Post-warm-up env steps decided, and how many of them were active / random.
+        self.n_decisions = 0
+        self.n_active = 0
+        self.n_random = 0
+
+    def _init_callback(self) -> None:
+        if not isinstance(self.model, OffPolicyAlgorithm):
+            raise TypeError(f"{type(self).__name__} needs an off-policy algorithm, got {type(self.model).__name__}")
+        if not isinstance(self.model.action_space, spaces.Box):
+            raise TypeError(f"Active exploration needs a continuous (Box) action space, got {self.model.action_space}")
+
+    def _on_training_start(self) -> None:
+        assert isinstance(self.model, OffPolicyAlgorithm)
+        self._hook = SampleActionHook(self.model, self._override)
+        self._hook.install()
+
+    def _on_training_end(self) -> None:
+        if self._hook is not None:
+            self._hook.uninstall()
+            self._hook = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    @property
+    def active_scorer(self) -> ActionScorer | None:
+        """The scorer active actions use now: the given one, else the buffer's ``score_fn`` if it can score actions."""
+        if self.scorer is not None:
+            return self.scorer
+        score_fn = getattr(getattr(self.model, "replay_buffer", None), "score_fn", None)
+        return score_fn if isinstance(score_fn, ActionScorer) else None
+
+    def _override(self, scaled_action: np.ndarray, n_envs: int) -> np.ndarray | None:
+        """Choose per env between the policy's (given) action, an active and a random one; returns scaled actions."""
+        u = self.rng.random(n_envs)
+        active = u < self.eps
+        rand = (u >= self.eps) & (u < self.eps + self.random_eps)
+        scorer = self.active_scorer if active.any() else None
+        if scorer is None:
+            active[:] = False
+        self.n_decisions += n_envs
+        self.n_active += int(active.sum())
+        self.n_random += int(rand.sum())
+        self.logger.record_mean("cai/active_action_share", float(active.mean()))
+        self.logger.record_mean("cai/random_action_share", float(rand.mean()))
+        if not (active.any() or rand.any()):
+            return None
+        new = np.array(scaled_action, dtype=np.float32, copy=True).reshape(n_envs, -1)
+        if rand.any():
+            new[rand] = self.rng.uniform(-1.0, 1.0, size=(int(rand.sum()), new.shape[1]))
+        if active.any():
+            assert scorer is not None
+            new[active] = self.select_active(scorer, _raw_observation(self.model)[active])  # type: ignore[arg-type]
+        return new
+
+    def select_active(self, scorer: ActionScorer, obs: np.ndarray) -> np.ndarray:
+        """
+        The argmax-contribution candidate for each state.
+
+        :param scorer: scorer with ``sample_actions`` / ``action_scores``
+        :param obs: raw observations, ``(N, obs_dim)``
+        :return: chosen scaled actions, ``(N, action_dim)``
+        """
+        n = obs.shape[0]
+        if self.n_candidates is None:
+            candidates = np.asarray(scorer.sample_actions(n), dtype=np.float32)
+        else:
+            action_dim = int(np.prod(self.model.action_space.shape))  # type: ignore[arg-type]
+            candidates = self.rng.uniform(-1.0, 1.0, size=(n, self.n_candidates, action_dim)).astype(np.float32)
+        contributions = np.asarray(scorer.action_scores(obs, candidates))
+        best = np.argmax(contributions, axis=1)
+        return candidates[np.arange(n), best]
+
+    @property
+    def active_share(self) -> float:
+        """Share of post-warm-up env steps that executed an active action."""
+        return self.n_active / max(self.n_decisions, 1)
+
+    @property
+    def random_share(self) -> float:
+        """Share of post-warm-up env steps that executed a uniform random action."""
+        return self.n_random / max(self.n_decisions, 1)
