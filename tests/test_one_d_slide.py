@@ -23,16 +23,14 @@ from cai_envs.one_d_slide import (
 )
 from gymnasium.utils.env_checker import check_env
 
-REFERENCE_DATA = Path(__file__).resolve().parents[1] / "shared" / "data" / "onedslide_reference_transitions.npz"
-if not REFERENCE_DATA.exists():  # the shared folder lives next to the checkout in some workspaces
-    REFERENCE_DATA = Path("/work/shared/data/onedslide_reference_transitions.npz")
+# A copy of the reference implementation's transitions (see tests/data/README.md), kept in the repository so that
+# the reproduction test always runs.
+REFERENCE_DATA = Path(__file__).resolve().parent / "data" / "onedslide_reference_transitions.npz"
 
 ENV_ID = "cai_envs:OneDSlide-v0"
 
 
 def _reference() -> dict[str, np.ndarray]:
-    if not REFERENCE_DATA.exists():
-        pytest.skip(f"reference data not found at {REFERENCE_DATA}")
     with np.load(REFERENCE_DATA) as data:
         return {key: data[key] for key in data.files}
 
