@@ -234,7 +234,8 @@ class CAIModelTrainingCallback(BaseCallback):
         self._pending_optimizer_state = None
 
     def _init_callback(self) -> None:
-        _ = self.buffer  # fail early with a clear message
+        self._check_spaces()  # fail early with a clear message: spaces first, they are the likelier mistake
+        _ = self.buffer
         self.build()
 
     def _on_training_start(self) -> None:
