@@ -24,6 +24,9 @@ from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.schedule import CAITrainingSchedule, TrainingPhase
 
 REPO = Path(__file__).resolve().parents[1]
+# Loading a buffer saved mid-episode truncates that episode: expected here.
+pytestmark = pytest.mark.filterwarnings("ignore:The last trajectory in the replay buffer will be truncated")
+
 N_BITS = 4
 MAX_STEPS = 8
 
