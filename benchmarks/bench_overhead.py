@@ -1,0 +1,268 @@
+"""Wall-clock overhead of CAI over plain DDPG + HER, measured side by side in one process on one core.
+
+Arms (same env, seeds and agent settings, run one after the other):
+
+- ``her``: DDPG + ``HerReplayBuffer`` (the baseline);
+- ``cai``: DDPG + ``CAIHerReplayBuffer`` (rank priorities) + ``CAIModelTrainingCallback`` with the paper's schedule
+  (full rounds, full rescoring) + ``ActiveExplorationCallback`` (ε = 0.3);
+- ``cai-fast``: as ``cai`` with early stopping on the held-out NLL and rescoring of the newest 1,000 episodes between
+  full rescores every 1,000 episodes.
+
+Time is split into agent updates (``model.train``, timed between ``on_rollout_end`` and the next
+``on_rollout_start``), model training and rescoring (the training callback's own timers) and the rest (env steps,
+action selection, storing and scoring new episodes). Per-episode seconds are reported as the mean over the run (which
+includes the model rounds: the real overhead) and as the median (the per-step overhead only).
+
+Settings follow the paper (spec §3, Table S3): FetchPush-v4, 50-step episodes, one env, 20 updates of 256 after every
+episode, 200 warm-up episodes, DDPG 3 × 256, γ 0.98, τ 0.05, noise σ 0.2, VecNormalize; model 4 × 256 tanh, batch
+500, rounds every 100 episodes from episode 199. ``torch.set_num_threads(1)``, deliberately: one core per run.
+
+Usage::
+
+    python benchmarks/bench_overhead.py                      # 400 episodes: rounds at 199, 299 and 399
+    python benchmarks/bench_overhead.py --episodes 300 --arms her cai-fast --json out.json
+    python benchmarks/bench_overhead.py --smoke              # tiny sizes, < 30 s (used by the tests)
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import DDPG, HerReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
+from sb3_cai.schedule import CAITrainingSchedule, TrainingPhase
+
+ARMS = ("her", "cai", "cai-fast")
+
+
+@dataclass
+class Sizes:
+    """Everything that differs between the full benchmark and the smoke run."""
+
+    episodes: int
+    warmup_episodes: int
+    gradient_steps: int
+    agent_arch: tuple[int, ...]
+    model_arch: tuple[int, ...]
+    schedule: CAITrainingSchedule
+    validation_every: int
+    validation_size: int
+    rescore_newest: int
+    full_rescore_every: int
+
+
+def full_sizes(episodes: int, batches_scale: float) -> Sizes:
+    paper = CAITrainingSchedule.paper()
+    phases = tuple(
+        TrainingPhase(p.start_episode, max(1, round(p.n_batches * batches_scale)), p.recent_fraction) for p in paper.phases
+    )
+    return Sizes(
+        episodes=episodes,
+        warmup_episodes=200,
+        gradient_steps=20,
+        agent_arch=(256, 256, 256),
+        model_arch=(256, 256, 256, 256),
+        schedule=CAITrainingSchedule(phases=phases),
+        validation_every=500,
+        validation_size=5_000,
+        rescore_newest=1_000,
+        full_rescore_every=1_000,
+    )
+
+
+def smoke_sizes() -> Sizes:
+    schedule = CAITrainingSchedule(phases=[(0, 40, 0.0), (4, 20, 0.25)], first_round=2, train_every=2, batch_size=64)
+    return Sizes(
+        episodes=4,
+        warmup_episodes=2,
+        gradient_steps=2,
+        agent_arch=(32, 32),
+        model_arch=(32, 32),
+        schedule=schedule,
+        validation_every=10,
+        validation_size=100,
+        rescore_newest=2,
+        full_rescore_every=4,
+    )
+
+
+class Timer(BaseCallback):
+    """Times agent updates (between rollout end and the next rollout start) and every episode's wall clock."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.agent_seconds = 0.0
+        self.episode_seconds: list[float] = []
+        self._rollout_end: float | None = None
+        self._episode_start = time.perf_counter()
+
+    def _on_training_start(self) -> None:
+        self._episode_start = time.perf_counter()
+
+    def _on_rollout_start(self) -> None:
+        if self._rollout_end is not None:
+            self.agent_seconds += time.perf_counter() - self._rollout_end
+            self._rollout_end = None
+
+    def _on_rollout_end(self) -> None:
+        self._rollout_end = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if np.any(self.locals["dones"]):
+            # The previous episode's time includes the agent update and any model round that followed it.
+            now = time.perf_counter()
+            self.episode_seconds.append(now - self._episode_start)
+            self._episode_start = now
+        return True
+
+
+def make_env(seed: int) -> VecNormalize:
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+
+    def make() -> gym.Env:
+        return gym.make("FetchPush-v4")
+
+    venv = DummyVecEnv([make])
+    venv.seed(seed)
+    return VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=5.0)
+
+
+def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:
+    env = make_env(seed)
+    episode_steps = 50
+    buffer_class = HerReplayBuffer if arm == "her" else CAIHerReplayBuffer
+    model = DDPG(
+        "MultiInputPolicy",
+        env,
+        learning_rate=1e-3,
+        buffer_size=500_000,
+        learning_starts=sizes.warmup_episodes * episode_steps,
+        batch_size=256,
+        tau=0.05,
+        gamma=0.98,
+        train_freq=(1, "episode"),
+        gradient_steps=sizes.gradient_steps,
+        action_noise=NormalActionNoise(np.zeros(4), 0.2 * np.ones(4)),
+        replay_buffer_class=buffer_class,
+        replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
+        policy_kwargs=dict(net_arch=list(sizes.agent_arch)),
+        seed=seed,
+        device="cpu",
+    )
+    timer = Timer()
+    callbacks: list[BaseCallback] = [timer]
+    training: CAIModelTrainingCallback | None = None
+    if arm != "her":
+        fast = arm == "cai-fast"
+        training = CAIModelTrainingCallback(
+            schedule=sizes.schedule,
+            model_kwargs=dict(hidden_sizes=sizes.model_arch),
+            target_scale=50.0,
+            early_stopping=fast,
+            validation_every=sizes.validation_every,
+            validation_size=sizes.validation_size,
+            rescore_newest_only=sizes.rescore_newest if fast else None,
+            full_rescore_every=sizes.full_rescore_every,
+            device="cpu",
+            seed=seed,
+        )
+        # Training first: a round fires in on_rollout_end before the timer's mark, so it is not counted as agent time.
+        callbacks = [training, ActiveExplorationCallback(eps=0.3, seed=seed), timer]
+    start = time.perf_counter()
+    model.learn(sizes.episodes * episode_steps, callback=callbacks)
+    total = time.perf_counter() - start
+    episodes = len(timer.episode_seconds)
+    result: dict[str, Any] = {
+        "episodes": episodes,
+        "total_seconds": total,
+        "mean_episode_seconds": total / max(episodes, 1),
+        "median_episode_seconds": float(np.median(timer.episode_seconds)) if episodes else float("nan"),
+        "agent_update_seconds": timer.agent_seconds,
+        "model_train_seconds": training.train_seconds if training else 0.0,
+        "rescore_seconds": training.rescore_seconds if training else 0.0,
+    }
+    result["other_seconds"] = (
+        total - result["agent_update_seconds"] - result["model_train_seconds"] - result["rescore_seconds"]
+    )
+    if training is not None:
+        result["model_rounds"] = training.n_rounds
+        result["last_round"] = {
+            k: v
+            for k, v in training.last_round_metrics.items()
+            if "seconds" in k or "nll" in k or k in ("n_batches", "n_rescored")
+        }
+    env.close()
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=400, help="training episodes per arm (>= 400 for 3 model rounds)")
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    parser.add_argument("--batches-scale", type=float, default=1.0, help="multiply the schedule's minibatches (1 = paper)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, a few episodes (< 30 s)")
+    parser.add_argument("--json", type=str, default=None, help="write the results here")
+    args = parser.parse_args()
+
+    th.set_num_threads(1)  # one core per run, deliberately: the paper's runs were one process each
+    sizes = smoke_sizes() if args.smoke else full_sizes(args.episodes, args.batches_scale)
+    arms = list(args.arms)
+    if "her" not in arms:
+        arms = ["her", *arms]
+    results: dict[str, Any] = {}
+    for arm in arms:
+        results[arm] = run_arm(arm, sizes, args.seed)
+        r = results[arm]
+        print(
+            f"{arm:9s} {r['episodes']:5d} episodes  mean {r['mean_episode_seconds']:.3f} s/ep  "
+            f"median {r['median_episode_seconds']:.3f} s/ep  | agent {r['agent_update_seconds']:.1f} s  "
+            f"model {r['model_train_seconds']:.1f} s  rescore {r['rescore_seconds']:.1f} s  other {r['other_seconds']:.1f} s",
+            flush=True,
+        )
+    her = results["her"]
+    ratios = {
+        arm: {
+            "mean": results[arm]["mean_episode_seconds"] / her["mean_episode_seconds"],
+            "median": results[arm]["median_episode_seconds"] / her["median_episode_seconds"],
+        }
+        for arm in arms
+        if arm != "her"
+    }
+    for arm, ratio in ratios.items():
+        print(f"{arm}/her: {ratio['mean']:.2f}x (mean s/episode, incl. model rounds), {ratio['median']:.2f}x (median)")
+    first_cai = next(iter(ratios), None)
+    output = {
+        **results,
+        "ratios": ratios,
+        "ratio_median_episode_seconds": ratios[first_cai]["median"] if first_cai else float("nan"),
+        "ratio_mean_episode_seconds": ratios[first_cai]["mean"] if first_cai else float("nan"),
+        "settings": {"episodes": sizes.episodes, "smoke": args.smoke, "batches_scale": args.batches_scale, "seed": args.seed},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "torch": th.__version__,
+        },
+    }
+    if args.json:
+        with open(args.json, "w") as file:
+            json.dump(output, file, indent=2)
+
+
+if __name__ == "__main__":
+    main()
