@@ -164,6 +164,9 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         # Episodes finished during the current add() call, scored in one batch afterwards: (start_row, env_idx).
         self._pending_episodes: list[tuple[int, int]] = []
         self._bonus_enabled: bool | None = None  # cached answer of the env, see _env_wants_scores()
+        # Episode table: the last one built, and the episodes finished since (start_row, env_idx, id).
+        self._table_base: EpisodeScores | None = None
+        self._new_episodes: list[tuple[int, int, int]] = []
         self._invalidate_cache()
 
     # ------------------------------------------------------------------ score function
@@ -243,6 +246,7 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         episode_start = int(self._current_ep_start[env_idx])
         super()._compute_episode_length(env_idx)
         self._episode_id_at_start[episode_start, env_idx] = self._n_finished_episodes
+        self._new_episodes.append((episode_start, env_idx, self._n_finished_episodes))
         self._n_finished_episodes += 1
         self._episode_score_at_start[episode_start, env_idx] = np.nan
         self._pending_episodes.append((episode_start, env_idx))
@@ -332,34 +336,56 @@ class CAIHerReplayBuffer(HerReplayBuffer):
     # ------------------------------------------------------------------ cached episode table and priorities
 
     def _invalidate_cache(self) -> None:
+        """Mark the episode table and the priorities as out of date (episodes or scores changed)."""
         self._cache: EpisodeScores | None = None
         self._cache_priorities: np.ndarray | None = None
         self._cache_cdf: np.ndarray | None = None
         self._cache_n_scored = 0
 
     def _episode_table(self) -> EpisodeScores:
-        """Valid finished episodes, rebuilt only after episodes or scores changed."""
-        if self._cache is None:
+        """
+        Valid finished episodes, oldest first, rebuilt only after episodes or scores changed.
+
+        The rebuild is incremental, O(number of episodes): the last table plus the episodes finished since, each
+        re-validated by a gather (its start cell still has ``ep_length > 0`` and its id), with scores re-read from
+        the start cells. Only the first build after unpickling scans the whole storage.
+        """
+        if self._cache is not None:
+            return self._cache
+        base = self._table_base
+        if base is None:
             rows = np.arange(self.buffer_size, dtype=np.int64)[:, None]
             # Episode start cells: valid (ep_length > 0) and the episode starts here (holds after wrap-around too).
             start_rows, env_indices = np.nonzero((self.ep_length > 0) & (self.ep_start == rows))
             ids = self._episode_id_at_start[start_rows, env_indices]
             order = np.argsort(ids, kind="stable")
-            start_rows, env_indices = start_rows[order].astype(np.int64), env_indices[order].astype(np.int64)
-            scores = self._episode_score_at_start[start_rows, env_indices]
-            self._cache = EpisodeScores(
-                start_rows=start_rows,
-                env_indices=env_indices,
-                lengths=self.ep_length[start_rows, env_indices].copy(),
-                scores=scores,
-                episode_ids=ids[order],
-            )
-            self._cache_n_scored = int(np.count_nonzero(~np.isnan(scores)))
-            self._cache_priorities = None
-            self._cache_cdf = None
-            for array in self._cache:
-                array.flags.writeable = False
-        return self._cache
+            start_rows, env_indices, ids = start_rows[order].astype(np.int64), env_indices[order].astype(np.int64), ids[order]
+        else:
+            start_rows, env_indices, ids = base.start_rows, base.env_indices, base.episode_ids
+            if self._new_episodes:
+                new = np.array(self._new_episodes, dtype=np.int64)  # (start_row, env_idx, id), in finishing order
+                start_rows = np.concatenate((start_rows, new[:, 0]))
+                env_indices = np.concatenate((env_indices, new[:, 1]))
+                ids = np.concatenate((ids, new[:, 2]))
+            # Overwritten episodes have ep_length 0 at their start; a start cell reused by a newer episode has its id.
+            valid = (self.ep_length[start_rows, env_indices] > 0) & (self._episode_id_at_start[start_rows, env_indices] == ids)
+            start_rows, env_indices, ids = start_rows[valid], env_indices[valid], ids[valid]
+        self._new_episodes = []
+        scores = self._episode_score_at_start[start_rows, env_indices]
+        table = EpisodeScores(
+            start_rows=start_rows,
+            env_indices=env_indices,
+            lengths=self.ep_length[start_rows, env_indices],
+            scores=scores,
+            episode_ids=ids,
+        )
+        for array in table:
+            array.flags.writeable = False
+        self._cache = self._table_base = table
+        self._cache_n_scored = int(np.count_nonzero(~np.isnan(scores)))
+        self._cache_priorities = None
+        self._cache_cdf = None
+        return table
 
     def _priorities_and_cdf(self) -> tuple[np.ndarray, np.ndarray]:
         table = self._episode_table()
@@ -626,7 +652,8 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         state["_score_fn"] = None
         state["_bonus_enabled"] = None
         state["_pending_episodes"] = []
-        for key in ("_cache", "_cache_priorities", "_cache_cdf"):
+        state["_new_episodes"] = []
+        for key in ("_cache", "_cache_priorities", "_cache_cdf", "_table_base"):
             state[key] = None
         state["_cache_n_scored"] = 0
         return state

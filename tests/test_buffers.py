@@ -253,6 +253,10 @@ def test_wrap_around_drops_overwritten_episodes(n_envs: int) -> None:
         assert filler.finished[0] not in expected_valid
         np.testing.assert_allclose(buffer.episode_priorities().sum(), 1.0)
         assert buffer.episode_priorities().shape == (len(expected_valid),)
+        # The incrementally maintained table equals a table rebuilt from scratch (unpickling scans the storage).
+        rebuilt = pickle.loads(pickle.dumps(buffer))
+        for got, want in zip(buffer.episode_scores(), rebuilt.episode_scores(), strict=True):
+            np.testing.assert_array_equal(got, want)
 
 
 def test_rescore_newest_episodes_only() -> None:
