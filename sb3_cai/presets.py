@@ -87,6 +87,8 @@ BASE_CONFIG: Config = {
         "schedule": copy.deepcopy(PAPER_SCHEDULE),
         "schedule_end": 10_200,
         "recent_episodes": 100,
+        "early_stopping": False,
+        "rescore_newest_only": None,
     },
     "eval": {
         "every_episodes": 200,
@@ -112,7 +114,12 @@ PRESETS: dict[str, Config] = {
 
 #: Environment-specific settings (spec §3 and §4); keys are env ids without the ``module:`` prefix.
 ENV_SETTINGS: dict[str, Config] = {
-    "OneDSlide-v0": {"cai": {"target_scale": 1.0}},
+    # The paper has no RL runs on 1D-Slide: its schedule is scaled down to the env's size (30-step episodes, a 4-dim
+    # state), so that the model costs about as much as the agent.
+    "OneDSlide-v0": {
+        "episodes": 3_000,
+        "cai": {"target_scale": 1.0, "schedule": [[0, 3_000, 0.0], [200, 500, 0.0], [1_200, 500, 0.25]]},
+    },
     "FetchPush-v4": {"cai": {"target_scale": 50.0}},
     "FetchPickAndPlace-v4": {"cai": {"target_scale": 50.0}},
     "FetchRotTable-v0": {

@@ -211,13 +211,13 @@ def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallba
         )
         training_callback = CAIModelTrainingCallback(
             schedule=schedule,
-            model_kwargs={
-                "hidden_sizes": tuple(cai["hidden_sizes"]),
-                "activation": cai["activation"],
-                "target_scale": cai["target_scale"],
-            },
-            learning_rate=cai["model_lr"],
+            model_kwargs={"hidden_sizes": tuple(cai["hidden_sizes"]), "activation": cai["activation"]},
+            target_scale=cai["target_scale"],
             n_actions=cai["n_actions"],
+            learning_rate=cai["model_lr"],
+            early_stopping=cai["early_stopping"],
+            rescore_newest_only=cai["rescore_newest_only"],
+            device=config["agent"]["device"] if config["agent"]["device"] != "auto" else None,
             seed=config["seed"],
         )
     exploration_callback: BaseCallback | None = None
