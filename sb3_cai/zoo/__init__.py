@@ -1,0 +1,109 @@
+"""rl-baselines3-zoo hyperparameters for DDPG with sb3-cai's presets.
+
+Each preset has a module here whose ``hyperparams`` dict the zoo reads with ``-conf``::
+
+    python -m rl_zoo3.train --algo ddpg --env FetchRotTable-v0 --gym-packages cai_envs -conf sb3_cai.zoo.cai_prio
+
+The dicts are built from :mod:`sb3_cai.presets`, so the zoo and ``sb3-cai train`` run the same settings. Values
+that the zoo ``eval()``s (``replay_buffer_class``, ``replay_buffer_kwargs``, ``policy_kwargs``, ``normalize``,
+``monitor_kwargs``) are strings that only use names of the zoo's own module (``importlib``, ``dict``), because the
+zoo evaluates them there, where sb3-cai is not imported. Callbacks and the bonus wrapper load by dotted name.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sb3_cai.config import Config
+from sb3_cai.presets import make_config, uses_cai_model
+
+#: The envs that get hyperparameters (FetchRotTable and 1D-Slide need ``--gym-packages cai_envs``).
+ZOO_ENVS: dict[str, int] = {
+    "FetchPush-v4": 50,
+    "FetchPickAndPlace-v4": 50,
+    "FetchRotTable-v0": 50,
+    "OneDSlide-v0": 30,
+}
+
+
+def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
+    """The zoo's hyperparameter entry of one env for an effective sb3-cai configuration.
+
+    :param config: A configuration from :func:`sb3_cai.presets.make_config`.
+    :param horizon: The env's episode length.
+    """
+    agent, her, cai = config["agent"], config["her"], config["cai"]
+    n_sampled_goal = her["n_sampled_goal"] if her["enabled"] else 0
+    buffer_kwargs = f"n_sampled_goal={n_sampled_goal}, goal_selection_strategy={her['goal_selection_strategy']!r}"
+    if uses_cai_model(config):
+        # The class name keeps "HerReplayBuffer" in it: the zoo's enjoy script checks for that substring.
+        buffer_class = "importlib.import_module('sb3_cai').CAIHerReplayBuffer"
+        buffer_kwargs += f", prioritization={cai['prioritization']!r}, alpha={cai['alpha']!r}"
+    else:
+        buffer_class = "HerReplayBuffer"
+    params: dict[str, Any] = {
+        "n_timesteps": config["episodes"] * horizon,
+        "policy": "MultiInputPolicy",
+        "learning_rate": agent["learning_rate"],
+        "buffer_size": agent["buffer_size"],
+        "batch_size": agent["batch_size"],
+        "gamma": agent["gamma"],
+        "tau": agent["tau"],
+        "learning_starts": agent["warmup_episodes"] * horizon,
+        "train_freq": [1, "episode"],
+        "gradient_steps": agent["gradient_steps"],
+        "noise_type": "normal",
+        "noise_std": agent["action_noise_sigma"],
+        "policy_kwargs": f"dict(net_arch={list(agent['net_arch'])!r})",
+        "replay_buffer_class": buffer_class,
+        "replay_buffer_kwargs": f"dict({buffer_kwargs})",
+        "monitor_kwargs": "dict(info_keywords=('is_success',))",
+    }
+    if agent["norm_obs"]:
+        params["normalize"] = f"dict(norm_obs=True, norm_reward=False, clip_obs={agent['clip_obs']!r})"
+    if cai["bonus"]:
+        bonus = {key: cai[key] for key in ("bonus_scale", "max_score", "reward_max", "extrinsic_scale")}
+        params["env_wrapper"] = [{"sb3_cai.wrappers.CAIBonusWrapper": bonus}]
+    callbacks: list[dict[str, Any]] = []
+    if uses_cai_model(config):
+        callbacks.append({"sb3_cai.callbacks.CAIModelTrainingCallback": training_callback_kwargs(config)})
+    active_eps = cai["active_eps"] if cai["active"] else 0.0
+    if active_eps > 0 or agent["random_eps"] > 0:
+        exploration = {"eps": active_eps, "random_eps": agent["random_eps"], "n_candidates": cai["n_candidates"]}
+        callbacks.append({"sb3_cai.callbacks.ActiveExplorationCallback": exploration})
+    if callbacks:
+        params["callback"] = callbacks
+    return params
+
+
+def training_callback_kwargs(config: Config) -> dict[str, Any]:
+    """Keyword arguments of :class:`~sb3_cai.callbacks.CAIModelTrainingCallback` for a configuration, as plain data
+    (the schedule as the dict form of :class:`~sb3_cai.schedule.CAITrainingSchedule`), so that the zoo can save them.
+
+    :param config: A configuration from :func:`sb3_cai.presets.make_config`.
+    """
+    cai = config["cai"]
+    return {
+        "schedule": {
+            "phases": [list(phase) for phase in cai["schedule"]],
+            "first_round": cai["first_round"],
+            "train_every": cai["train_every"],
+            "end": cai["schedule_end"],
+            "batch_size": cai["model_batch_size"],
+            "recent_episodes": cai["recent_episodes"],
+        },
+        "model_kwargs": {"hidden_sizes": list(cai["hidden_sizes"]), "activation": cai["activation"]},
+        "target_scale": cai["target_scale"],
+        "n_actions": cai["n_actions"],
+        "learning_rate": cai["model_lr"],
+        "early_stopping": cai["early_stopping"],
+        "rescore_newest_only": cai["rescore_newest_only"],
+    }
+
+
+def zoo_hyperparams(preset: str) -> dict[str, dict[str, Any]]:
+    """The zoo hyperparameter dict of a preset: one entry per env of :data:`ZOO_ENVS`.
+
+    :param preset: One of :data:`sb3_cai.presets.PRESETS`.
+    """
+    return {env_id: zoo_env_hyperparams(make_config(preset, env_id), horizon) for env_id, horizon in ZOO_ENVS.items()}
