@@ -52,7 +52,8 @@ def average_ranks_descending(scores: np.ndarray) -> np.ndarray:
         return np.zeros(0, dtype=np.float64)
     # Map NaN to -inf so that unscored episodes sort last; -inf itself cannot come from a validated score_fn.
     keys = np.where(np.isnan(scores), -np.inf, scores)
-    order = np.argsort(-keys, kind="stable")
+    # Any sort order works: tied values get the same averaged rank whatever their relative order.
+    order = np.argsort(-keys)
     sorted_keys = keys[order]
     # Boundaries of runs of equal values in the sorted order.
     new_group = np.empty(n, dtype=bool)
