@@ -442,7 +442,7 @@ def test_bench_overhead_smoke(tmp_path: Path) -> None:
         [sys.executable, str(REPO / "benchmarks" / "bench_overhead.py"), "--smoke", "--json", str(out)],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,  # < 30 s on an idle core; generous for loaded CI machines
         env={**os.environ, "PYTHONPATH": str(REPO)},
     )
     assert result.returncode == 0, result.stdout + result.stderr
