@@ -109,7 +109,8 @@ PRESETS: dict[str, Config] = {
     "cai-prio-bonus": {"cai": {"prioritization": "rank", "bonus": True}},
     "cai-prio-active": {"cai": {"prioritization": "rank", "active": True}, "agent": {"random_eps": 0.0}},
     "cai-all": {"cai": {"prioritization": "rank", "bonus": True, "active": True}, "agent": {"random_eps": 0.0}},
-    "cai-intrinsic": {"cai": {"bonus": True, "extrinsic_scale": 0.0}, "her": {"enabled": False}},
+    # Bonus-only reward in [0, λ·max_score]: the cap at 0 that protects the sparse task reward would zero it, so it is lifted.
+    "cai-intrinsic": {"cai": {"bonus": True, "extrinsic_scale": 0.0, "reward_max": 1.0}, "her": {"enabled": False}},
 }
 
 #: Environment-specific settings (spec §3 and §4); keys are env ids without the ``module:`` prefix.

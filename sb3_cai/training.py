@@ -184,6 +184,7 @@ def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> Off
         "verbose": 0,
     }
     if config["algo"] in ("ddpg", "td3"):
+        assert env.action_space.shape is not None, "DDPG/TD3 need a Box action space"
         action_dim = int(np.prod(env.action_space.shape))
         kwargs["action_noise"] = NormalActionNoise(np.zeros(action_dim), agent["action_noise_sigma"] * np.ones(action_dim))
     return algo_class("MultiInputPolicy", env, **kwargs)
@@ -283,7 +284,9 @@ class RunCheckpointCallback(BaseCallback):
         if self.cai_callback is not None:
             _atomic(self.checkpoint_dir / "cai_model.pt", lambda tmp: self.cai_callback.save(tmp))  # type: ignore[union-attr]
         if self.save_buffer:
-            _atomic(self.checkpoint_dir / "replay_buffer.pkl", lambda tmp: self.model.save_replay_buffer(tmp))
+            model = self.model
+            assert isinstance(model, OffPolicyAlgorithm)
+            _atomic(self.checkpoint_dir / "replay_buffer.pkl", lambda tmp: model.save_replay_buffer(tmp))
         state = {"episodes_done": self.episodes_done, "num_timesteps": self.model.num_timesteps, "saved_at": time.time()}
         _atomic(self.checkpoint_dir / STATE_FILE, lambda tmp: Path(tmp).write_text(json.dumps(state)))
         self.logger.record("time/checkpoint_s", time.time() - start)
