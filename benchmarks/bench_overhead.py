@@ -182,13 +182,16 @@ def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:
         )
         # Training first: a round fires in on_rollout_end before the timer's mark, so it is not counted as agent time.
         callbacks = [training, ActiveExplorationCallback(eps=0.3, seed=seed), timer]
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     model.learn(sizes.episodes * episode_steps, callback=callbacks)
-    total = time.perf_counter() - start
+    total, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     episodes = len(timer.episode_seconds)
     result: dict[str, Any] = {
         "episodes": episodes,
         "total_seconds": total,
+        # Process CPU time: robust to other load on a shared machine (wall-clock figures are not).
+        "cpu_seconds": cpu,
+        "mean_episode_cpu_seconds": cpu / max(episodes, 1),
         "mean_episode_seconds": total / max(episodes, 1),
         "median_episode_seconds": float(np.median(timer.episode_seconds)) if episodes else float("nan"),
         "agent_update_seconds": timer.agent_seconds,
@@ -239,12 +242,16 @@ def main() -> None:
         arm: {
             "mean": results[arm]["mean_episode_seconds"] / her["mean_episode_seconds"],
             "median": results[arm]["median_episode_seconds"] / her["median_episode_seconds"],
+            "cpu": results[arm]["cpu_seconds"] / her["cpu_seconds"],
         }
         for arm in arms
         if arm != "her"
     }
     for arm, ratio in ratios.items():
-        print(f"{arm}/her: {ratio['mean']:.2f}x (mean s/episode, incl. model rounds), {ratio['median']:.2f}x (median)")
+        print(
+            f"{arm}/her: {ratio['mean']:.2f}x (mean s/episode, incl. model rounds), {ratio['median']:.2f}x (median), "
+            f"{ratio['cpu']:.2f}x (process CPU time)"
+        )
     first_cai = next(iter(ratios), None)
     output = {
         **results,
