@@ -111,6 +111,9 @@ def gather_transitions(buffer: Any, rows: np.ndarray, envs: np.ndarray) -> tuple
             raise ValueError(f"buffer observations have no {key!r} key (keys: {sorted(observations)})")
     obs = observations["observation"][rows, envs]
     actions = buffer.actions[rows, envs]
-    delta_goal = next_observations["achieved_goal"][rows, envs] - observations["achieved_goal"][rows, envs]
+    # Subtract in floating point: integer goals (e.g. uint8 bits) would wrap around.
+    goal = observations["achieved_goal"][rows, envs]
+    float_dtype = np.result_type(goal.dtype, np.float32)
+    delta_goal = next_observations["achieved_goal"][rows, envs].astype(float_dtype) - goal.astype(float_dtype)
     n = len(rows)
     return obs.reshape(n, -1), actions.reshape(n, -1), delta_goal.reshape(n, -1)

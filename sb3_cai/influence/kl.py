@@ -75,7 +75,8 @@ def _pairwise_kl(var: th.Tensor, sq_diff: th.Tensor) -> th.Tensor:
     log_var_sum = th.log(var).sum(dim=-1)  # (N, K)
     # (v_k + (μ_m − μ_k)²) / v_m; for identical components this is exactly 1, so the KL is exactly 0.
     ratio = ((var.unsqueeze(2) + sq_diff) / var.unsqueeze(1)).sum(dim=-1)
-    return 0.5 * (ratio + log_var_sum.unsqueeze(1) - log_var_sum.unsqueeze(2) - var.shape[-1])
+    # Grouped so that identical components give exactly (D - D) + (S - S) = 0.
+    return 0.5 * ((ratio - var.shape[-1]) + (log_var_sum.unsqueeze(1) - log_var_sum.unsqueeze(2)))
 
 
 def _pairwise_log_overlap(var: th.Tensor, sq_diff: th.Tensor) -> th.Tensor:
@@ -93,7 +94,9 @@ def pairwise_kl(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K, K) whose entry ``[n, k, m]`` is ``KL(N_k || N_m)``; the diagonal is exactly 0.
     """
-    return _pairwise_kl(var, _squared_differences(mean))
+    if _needs_grad(mean, var):
+        return _pairwise_kl(var, _squared_differences(mean))
+    return _pairwise_sums_no_grad(mean, var, want_kl=True, want_overlap=False)[0]
 
 
 def pairwise_log_overlap(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
@@ -104,7 +107,9 @@ def pairwise_log_overlap(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K, K), symmetric in ``k`` and ``m``.
     """
-    return _pairwise_log_overlap(var, _squared_differences(mean))
+    if _needs_grad(mean, var):
+        return _pairwise_log_overlap(var, _squared_differences(mean))
+    return _pairwise_sums_no_grad(mean, var, want_kl=False, want_overlap=True)[1]
 
 
 def _upper_from_kl(kl: th.Tensor) -> th.Tensor:
@@ -139,6 +144,45 @@ def kl_lower_bound(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     return _lower_from_log_overlap(var, pairwise_log_overlap(mean, var))
 
 
+def _needs_grad(*tensors: th.Tensor) -> bool:
+    return th.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _pairwise_sums_no_grad(mean: th.Tensor, var: th.Tensor, want_kl: bool, want_overlap: bool) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The (N, K, K) pairwise terms without autograd, one dimension at a time with in-place updates: no (N, K, K, D)
+    temporaries and no reductions over the short last axis, which are what makes the broadcast form slow.
+
+    :return: ``(kl, log_overlap)``; an unrequested one is an empty tensor.
+    """
+    n_rows, n_comp, n_dims = mean.shape
+    mean_d, var_d = mean.permute(2, 0, 1).contiguous(), var.permute(2, 0, 1).contiguous()  # (D, N, K)
+    ratio_sum = mean.new_zeros((n_rows, n_comp, n_comp)) if want_kl else mean.new_empty(0)
+    quad = mean.new_zeros((n_rows, n_comp, n_comp)) if want_overlap else mean.new_empty(0)
+    log_var_sums = mean.new_zeros((n_rows, n_comp, n_comp)) if want_overlap else mean.new_empty(0)
+    sq = mean.new_empty((n_rows, n_comp, n_comp))
+    var_sum = mean.new_empty((n_rows, n_comp, n_comp)) if want_overlap else mean.new_empty(0)
+    for d in range(n_dims):  # D is the (small) target size, never N or K
+        mu, v = mean_d[d], var_d[d]
+        th.sub(mu.unsqueeze(2), mu.unsqueeze(1), out=sq)
+        sq.mul_(sq)
+        if want_overlap:
+            th.add(v.unsqueeze(2), v.unsqueeze(1), out=var_sum)
+            quad.addcdiv_(sq, var_sum)
+            log_var_sums.add_(var_sum.log_())
+        if want_kl:
+            # (v_k + (μ_k − μ_m)²) / v_m, exactly 1 for identical components
+            ratio_sum.addcdiv_(sq.add_(v.unsqueeze(2)), v.unsqueeze(1))
+    kl = mean.new_empty(0)
+    if want_kl:
+        log_var = th.log(var).sum(dim=-1)
+        kl = ratio_sum.sub_(n_dims).add_(log_var.unsqueeze(1) - log_var.unsqueeze(2)).mul_(0.5)
+    log_overlap = mean.new_empty(0)
+    if want_overlap:
+        log_overlap = quad.add_(log_var_sums).add_(n_dims * _LOG_2PI).mul_(-0.5)
+    return kl, log_overlap
+
+
 def kl_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     """
     The default estimate ``½(U_k + L_k)``; computes the squared mean differences once for both bounds.
@@ -147,10 +191,12 @@ def kl_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K).
     """
-    sq_diff = _squared_differences(mean)
-    upper = _upper_from_kl(_pairwise_kl(var, sq_diff))
-    lower = _lower_from_log_overlap(var, _pairwise_log_overlap(var, sq_diff))
-    return 0.5 * (upper + lower)
+    if _needs_grad(mean, var):
+        sq_diff = _squared_differences(mean)
+        kl, log_overlap = _pairwise_kl(var, sq_diff), _pairwise_log_overlap(var, sq_diff)
+    else:
+        kl, log_overlap = _pairwise_sums_no_grad(mean, var, want_kl=True, want_overlap=True)
+    return 0.5 * (_upper_from_kl(kl) + _lower_from_log_overlap(var, log_overlap))
 
 
 def kl_to_averaged_gaussian(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
@@ -165,7 +211,7 @@ def kl_to_averaged_gaussian(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     mean_bar = mean.mean(dim=1, keepdim=True)
     var_bar = var.mean(dim=1, keepdim=True)
     diff = mean - mean_bar
-    kl = 0.5 * ((var + diff * diff) / var_bar + th.log(var_bar) - th.log(var) - 1.0).sum(dim=-1)
+    kl = 0.5 * (((var + diff * diff) / var_bar - 1.0) + (th.log(var_bar) - th.log(var))).sum(dim=-1)
     return kl.clamp_min(0.0)
 
 

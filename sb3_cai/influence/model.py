@@ -3,7 +3,7 @@
 import importlib
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch as th
@@ -83,6 +83,19 @@ def _activation_from_serializable(name: str) -> str | type[nn.Module]:
     return obj
 
 
+_INPLACE_ACTIVATIONS: dict[type[nn.Module], Callable[[th.Tensor], th.Tensor]] = {
+    nn.Tanh: th.Tensor.tanh_,
+    nn.ReLU: th.Tensor.relu_,
+}
+
+
+def _activate(activation: nn.Module, x: th.Tensor) -> th.Tensor:
+    """Apply ``activation``, in place where that is known to be equivalent (saves a pass and an allocation per layer);
+    only used without autograd."""
+    inplace = _INPLACE_ACTIVATIONS.get(type(activation))
+    return inplace(x) if inplace is not None else activation(x)
+
+
 class CAIModel(nn.Module):
     """
     Diagonal-Gaussian forward model ``p(target | observation, action) = N(μ(s, a), diag σ²(s, a))``.
@@ -142,6 +155,7 @@ class CAIModel(nn.Module):
         self.target_scale = float(target_scale)
         self.min_var = float(min_var)
         self.max_var = float(max_var)
+        activation_cls = resolve_activation(activation)
         self._kwargs: dict[str, Any] = dict(
             obs_dim=obs_dim,
             action_dim=action_dim,
@@ -160,7 +174,6 @@ class CAIModel(nn.Module):
 
         in_dim = obs_dim + action_dim
         self.input_norm: nn.BatchNorm1d | None = nn.BatchNorm1d(in_dim, affine=False, momentum=0.1) if input_norm else None
-        activation_cls = resolve_activation(activation)
         self.hidden = nn.ModuleList()
         self.activations = nn.ModuleList()
         for width in hidden_sizes:
@@ -284,9 +297,9 @@ class CAIModel(nn.Module):
         obs_part = F.linear(obs, weight[:, : self.obs_dim], bias)  # (N, H)
         action_part = actions.reshape(n_states * n_actions, self.action_dim) @ weight[:, self.obs_dim :].t()
         x = action_part.view(n_states, n_actions, -1).add_(obs_part.unsqueeze(1)).view(n_states * n_actions, -1)
-        x = self.activations[0](x)
+        x = _activate(self.activations[0], x)
         for layer, activation in zip(self.hidden[1:], self.activations[1:], strict=True):
-            x = activation(layer(x))
+            x = _activate(activation, layer(x))
         mean, var = self._heads(x)
         return mean.view(n_states, n_actions, -1), var.view(n_states, n_actions, -1)
 

@@ -11,11 +11,11 @@ from torch.nn.utils import parametrize
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy, kl_to_mixture
 from sb3_cai.influence.utils import module_mode
 
-# Working-memory budget per chunk. Per state the scorer holds about 3 hidden activations of K × width floats and a
-# few (K, K, D) tensors of the KL; at K = 32 with 4 × 256 layers that is ~0.15 MB, so chunks of ~1,000 states stay
-# near this budget while keeping matrix products large enough to run at full speed (see docs/performance.md).
-DEFAULT_CHUNK_BYTES = 192 * 2**20
-_MIN_CHUNK, _MAX_CHUNK = 16, 65_536
+# Rows (state, action pairs) per forward pass when chunk_size is None. On a CPU, ~2,048 rows keep each layer's
+# activations (2,048 × 256 floats = 2 MiB) and the (chunk, K, K) KL terms in cache, which measured faster than larger
+# chunks (docs/performance.md); a GPU wants large batches. Either way the memory stays bounded (tens of MiB).
+AUTO_CHUNK_ROWS = {"cpu": 2_048, "cuda": 262_144}
+_DEFAULT_CHUNK_ROWS = 2_048
 
 
 def _check_box(action_space: spaces.Space) -> spaces.Box:
@@ -68,7 +68,7 @@ class CAIScorer:
     :param seed: Seed of the scorer's own ``numpy.random.Generator``; the global NumPy RNG is never used, so scoring
         does not disturb (and is not disturbed by) the RL algorithm's random state.
     :param approx: KL estimate, see :func:`~sb3_cai.influence.kl.kl_to_mixture`; ``"var_prod"`` = ½(upper + lower).
-    :param chunk_size: States per forward pass; ``None`` picks one from :data:`DEFAULT_CHUNK_BYTES`.
+    :param chunk_size: States per forward pass; ``None`` picks one for the device from :data:`AUTO_CHUNK_ROWS`.
     :param device: Device for the computation; ``None`` uses the model's device. The model is not moved.
     """
 
@@ -109,12 +109,11 @@ class CAIScorer:
 
     @property
     def chunk_size(self) -> int:
-        """States per batched forward pass (bounded memory)."""
+        """States per batched forward pass (bounded memory; see :data:`AUTO_CHUNK_ROWS`)."""
         if self._chunk_size is not None:
             return self._chunk_size
-        widths = [m.out_features for m in self.model.modules() if isinstance(m, nn.Linear)] or [256]
-        bytes_per_state = 4 * self.n_actions * (3 * max(widths) + 8 * self.n_actions * 4)
-        return int(np.clip(DEFAULT_CHUNK_BYTES // bytes_per_state, _MIN_CHUNK, _MAX_CHUNK))
+        rows = AUTO_CHUNK_ROWS.get(self.device.type, _DEFAULT_CHUNK_ROWS)
+        return max(1, rows // self.n_actions)
 
     def sample_actions(self, n_states: int) -> np.ndarray:
         """

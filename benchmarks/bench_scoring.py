@@ -1,0 +1,123 @@
+"""Throughput of CAI scoring against a plain matmul workload of the same layer shapes.
+
+Scores random states with the RL model (4 × 256 Tanh, action_dim 4, target_dim 3) at K sampled actions per state,
+using all CPU cores on purpose, and times, in the same run, the bare matrix products of the same layers on the same
+row batches (``torch.addmm`` on ``chunk × K`` rows, no activation, no KL). The ratio says how close scoring gets to the
+machine's matmul speed. Median of several repeats.
+
+    python benchmarks/bench_scoring.py                      # 25- and 29-dim observations
+    python benchmarks/bench_scoring.py --time-transitions 500000 --obs-dims 25
+    python benchmarks/bench_scoring.py --smoke              # a few seconds, for the test-suite
+"""
+
+import argparse
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_cai.influence import CAIModel, CAIScorer
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up (allocator, thread pool, kernels)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def make_model(obs_dim: int, action_dim: int, target_dim: int, hidden: tuple[int, ...]) -> CAIModel:
+    model = CAIModel(obs_dim, action_dim, target_dim, hidden_sizes=hidden)
+    model.train()
+    with th.no_grad():  # realistic (non-initial) BatchNorm statistics
+        model(th.randn(4096, obs_dim) * 2 + 1, th.rand(4096, action_dim) * 2 - 1)
+    return model.eval()
+
+
+def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int) -> Callable[[], None]:
+    """Plain ``addmm`` calls with the shapes of every linear layer of ``model`` on ``chunk × K``-row batches."""
+    in_dim = model.obs_dim + model.action_dim
+    widths = [layer.out_features for layer in model.hidden]  # type: ignore[union-attr]
+    shapes = list(zip([in_dim, *widths[:-1]], widths, strict=True))
+    shapes += [(widths[-1], model.target_dim)] * 2  # mean and variance heads
+    weights = [(th.randn(n_in, n_out) / n_in**0.5, th.zeros(n_out)) for n_in, n_out in shapes]
+    rows = chunk * n_actions
+    x0 = th.randn(rows, in_dim)
+    n_chunks, last = divmod(n_states, chunk)
+    chunk_rows = [rows] * n_chunks + ([last * n_actions] if last else [])
+
+    def run() -> None:
+        with th.inference_mode():
+            for r in chunk_rows:
+                x = x0[:r]
+                for (w, b), (n_in, _) in zip(weights[:-2], shapes[:-2], strict=True):
+                    assert x.shape[1] == n_in
+                    x = th.addmm(b, x, w)
+                th.addmm(weights[-2][1], x, weights[-2][0])
+                th.addmm(weights[-1][1], x, weights[-1][0])
+
+    return run
+
+
+def flops_per_state(model: CAIModel, n_actions: int) -> float:
+    linear = [layer for layer in model.modules() if isinstance(layer, th.nn.Linear)]
+    return 2.0 * n_actions * sum(layer.in_features * layer.out_features for layer in linear)
+
+
+def bench_one(obs_dim: int, args: argparse.Namespace) -> None:
+    model = make_model(obs_dim, args.action_dim, args.target_dim, tuple(args.hidden))
+    space = spaces.Box(-1.0, 1.0, (args.action_dim,), dtype=np.float32)
+    scorer = CAIScorer(model, space, n_actions=args.n_actions, seed=0, chunk_size=args.chunk_size)
+    obs = np.random.default_rng(0).normal(size=(args.n_states, obs_dim)).astype(np.float32)
+    t_score = median_seconds(lambda: scorer(obs), args.repeats)
+    t_matmul = median_seconds(matmul_workload(model, args.n_states, scorer.chunk_size, args.n_actions), args.repeats)
+    score_rate, matmul_rate = args.n_states / t_score, args.n_states / t_matmul
+    gflops = flops_per_state(model, args.n_actions) * matmul_rate / 1e9
+    print(
+        f"obs_dim {obs_dim:3d}  K {args.n_actions}  chunk {scorer.chunk_size}  "
+        f"scorer {score_rate:9.0f} states/s  matmul {matmul_rate:9.0f} states/s ({gflops:.0f} GFLOP/s)  "
+        f"achieved/matmul {score_rate / matmul_rate:6.1%}  "
+        f"500k transitions ≈ {500_000 / score_rate:.1f} s (from the rate)"
+    )
+    if args.time_transitions:
+        big = np.random.default_rng(1).normal(size=(args.time_transitions, obs_dim)).astype(np.float32)
+        start = time.perf_counter()
+        scorer(big)
+        print(f"obs_dim {obs_dim:3d}  scored {args.time_transitions} transitions in {time.perf_counter() - start:.1f} s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--obs-dims", type=int, nargs="+", default=[25, 29])
+    parser.add_argument("--action-dim", type=int, default=4)
+    parser.add_argument("--target-dim", type=int, default=3)
+    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256, 256])
+    parser.add_argument("--n-actions", type=int, default=32, help="K, sampled actions per state")
+    parser.add_argument("--n-states", type=int, default=20_000, help="states per timed call")
+    parser.add_argument("--chunk-size", type=int, default=None, help="states per forward pass (default: scorer's auto)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads (default: all cores)")
+    parser.add_argument("--time-transitions", type=int, default=0, help="also time one call on this many states")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, runs in a few seconds")
+    args = parser.parse_args()
+    if args.smoke:
+        args.obs_dims, args.hidden, args.n_states, args.repeats, args.time_transitions = [25], [64, 64], 256, 2, 0
+    th.set_num_threads(args.threads)
+    print(
+        f"torch {th.__version__}, {th.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
+        f"float32, hidden {args.hidden}, {args.n_states} states per call, median of {args.repeats}"
+    )
+    for obs_dim in args.obs_dims:
+        bench_one(obs_dim, args)
+
+
+if __name__ == "__main__":
+    main()
