@@ -1,0 +1,295 @@
+"""Sample-efficiency runner: train presets × seeds in parallel processes and compare their success curves.
+
+Each run is an ordinary ``sb3-cai train`` run (the paper's evaluation protocol: deterministic test episodes every
+``eval.every_episodes`` training episodes, success of the final step) in ``OUT/runs/<ENV>_<PRESET>_s<SEED>``. A run
+that already has a checkpoint is resumed, so the whole study continues across sittings: start the same command
+again. When all runs have stopped (finished or interrupted), the script collects every ``results.csv`` into
+``OUT/<ENV>_success.csv`` (columns preset, seed, episode, success), plots mean ± std curves to ``OUT/<ENV>_success.png``
+and writes ``OUT/<ENV>_summary.json`` / ``.md``: episodes to reach 50 % and 80 % success per seed and preset (or the
+success at the budget), the CAI/HER ratio, and the wall-clock split (model training and rescoring seconds from the
+``cai/`` TensorBoard tags; the rest is the agent and the env).
+
+Example (two cores, three seeds each of two presets, 3,000 episodes)::
+
+    python benchmarks/sample_efficiency.py --env FetchPush-v4 --presets her cai-prio --seeds 0 1 2 --episodes 3000 \
+        --out results/sample_efficiency --workers 2
+
+``--smoke`` runs a tiny version in about a minute (used by the test suite).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SMOKE_OVERRIDES = [
+    "agent.warmup_episodes=4",
+    "agent.gradient_steps=2",
+    "agent.net_arch=[32, 32]",
+    "cai.hidden_sizes=[32, 32]",
+    "cai.first_round=6",
+    "cai.train_every=4",
+    "cai.schedule=[[0, 20, 0.0]]",
+    "eval.every_episodes=4",
+    "eval.n_episodes=3",
+    "checkpoint.every_episodes=4",
+]
+
+
+def run_name(env_id: str, preset: str, seed: int) -> str:
+    """The run directory name used by ``sb3-cai train`` (``ENV_PRESET_sSEED``).
+
+    :param env_id: Gymnasium id.
+    :param preset: Preset name.
+    :param seed: Seed.
+    """
+    return f"{env_id.split(':', 1)[-1]}_{preset}_s{seed}"
+
+
+def launch(env_id: str, preset: str, seed: int, episodes: int, runs_dir: Path, overrides: list[str], threads: int) -> int:
+    """Train (or resume) one run in a subprocess; returns its exit code. Output goes to ``<run>.log``.
+
+    :param env_id: Gymnasium id.
+    :param preset: Preset name.
+    :param seed: Seed.
+    :param episodes: Total budget in episodes.
+    :param runs_dir: Parent folder of the run directories.
+    :param overrides: ``KEY=VALUE`` overrides for a new run.
+    :param threads: torch threads of the run.
+    """
+    name = run_name(env_id, preset, seed)
+    run_dir = runs_dir / name
+    command = [sys.executable, "-m", "sb3_cai", "train", "--no-progress-bar"]
+    if (run_dir / "checkpoint" / "state.json").is_file():
+        command += ["--resume", str(run_dir), "--episodes", str(episodes)]
+        state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+        if state["episodes_done"] >= episodes:
+            return 0
+    else:
+        if (run_dir / "config.yaml").exists():  # started but never checkpointed: start again
+            for path in sorted(run_dir.rglob("*"), reverse=True):
+                path.unlink() if path.is_file() else path.rmdir()
+        command += ["--preset", preset, "--env", env_id, "--seed", str(seed), "--episodes", str(episodes)]
+        command += ["--log-dir", str(runs_dir), "--run-name", name, "--set", f"torch_threads={threads}"]
+        for item in overrides:
+            command += ["--set", item]
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    with (runs_dir / f"{name}.log").open("a") as log:
+        log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
+        log.flush()
+        return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
+
+
+def read_results(run_dir: Path) -> list[dict[str, float]]:
+    """Rows of a run's ``results.csv`` (empty when it has none yet).
+
+    :param run_dir: The run directory.
+    """
+    path = run_dir / "results.csv"
+    if not path.is_file():
+        return []
+    with path.open() as handle:
+        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
+
+
+def episodes_to_reach(rows: list[dict[str, float]], threshold: float) -> float | None:
+    """The first evaluated training episode with success ≥ ``threshold`` (``None`` if never reached).
+
+    :param rows: A run's result rows, in order.
+    :param threshold: Success rate in [0, 1].
+    """
+    for row in rows:
+        if row["success_rate"] >= threshold:
+            return row["episode"]
+    return None
+
+
+def time_split(run_dir: Path) -> dict[str, float]:
+    """Seconds spent in CAI model training and rescoring (sums of the ``cai/`` TensorBoard scalars) and in total.
+
+    :param run_dir: The run directory.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    totals = {"model_train_s": 0.0, "rescore_s": 0.0}
+    for events in sorted((run_dir / "tb").glob("*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        tags = accumulator.Tags()["scalars"]
+        for tag, key in (("cai/train_seconds", "model_train_s"), ("cai/rescore_seconds", "rescore_s")):
+            if tag in tags:
+                totals[key] += float(sum(event.value for event in accumulator.Scalars(tag)))
+    rows = read_results(run_dir)
+    totals["total_s"] = rows[-1]["wall_time_s"] if rows else float("nan")
+    totals["agent_and_env_s"] = totals["total_s"] - totals["model_train_s"] - totals["rescore_s"]
+    return totals
+
+
+def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path, out: Path) -> dict[str, Any]:
+    """Collect the runs into a CSV, a plot and a summary (JSON and Markdown).
+
+    :param env_id: Gymnasium id.
+    :param presets: Preset names (the first is the baseline of the ratios).
+    :param seeds: Seeds.
+    :param runs_dir: Parent folder of the run directories.
+    :param out: Output folder.
+    """
+    env_name = env_id.split(":", 1)[-1]
+    curves: dict[str, dict[int, list[dict[str, float]]]] = {}
+    with (out / f"{env_name}_success.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["preset", "seed", "episode", "success"])
+        for preset in presets:
+            curves[preset] = {}
+            for seed in seeds:
+                rows = read_results(runs_dir / run_name(env_id, preset, seed))
+                curves[preset][seed] = rows
+                for row in rows:
+                    writer.writerow([preset, seed, int(row["episode"]), row["success_rate"]])
+    summary: dict[str, Any] = {"env": env_id, "presets": {}}
+    for preset in presets:
+        entry: dict[str, Any] = {"seeds": {}}
+        for seed, rows in curves[preset].items():
+            entry["seeds"][seed] = {
+                "episodes_trained": rows[-1]["episode"] if rows else 0,
+                "final_success": rows[-1]["success_rate"] if rows else None,
+                "episodes_to_50": episodes_to_reach(rows, 0.5),
+                "episodes_to_80": episodes_to_reach(rows, 0.8),
+                **time_split(runs_dir / run_name(env_id, preset, seed)),
+            }
+        for key in ("episodes_to_50", "episodes_to_80"):
+            values = [s[key] for s in entry["seeds"].values()]
+            entry[f"median_{key}"] = float(np.median(values)) if values and all(v is not None for v in values) else None
+        finals = [s["final_success"] for s in entry["seeds"].values() if s["final_success"] is not None]
+        entry["mean_final_success"] = float(np.mean(finals)) if finals else None
+        totals = [s["total_s"] for s in entry["seeds"].values() if np.isfinite(s["total_s"])]
+        entry["median_wall_s"] = float(np.median(totals)) if totals else None
+        summary["presets"][preset] = entry
+    baseline = summary["presets"][presets[0]]
+    for preset in presets[1:]:
+        entry = summary["presets"][preset]
+        for key in ("median_episodes_to_50", "median_episodes_to_80"):
+            ours, theirs = entry[key], baseline[key]
+            entry[f"{key}_speedup_vs_{presets[0]}"] = theirs / ours if ours and theirs else None
+        if entry["median_wall_s"] and baseline["median_wall_s"]:
+            entry[f"wall_ratio_vs_{presets[0]}"] = entry["median_wall_s"] / baseline["median_wall_s"]
+    (out / f"{env_name}_summary.json").write_text(json.dumps(summary, indent=1))
+    plot_curves(curves, env_name, out / f"{env_name}_success.png")
+    (out / f"{env_name}_summary.md").write_text(summary_markdown(summary))
+    return summary
+
+
+def plot_curves(curves: dict[str, dict[int, list[dict[str, float]]]], title: str, path: Path) -> None:
+    """Mean ± std success over seeds per preset, on the evaluated episodes that all seeds reached.
+
+    :param curves: preset -> seed -> result rows.
+    :param title: Plot title.
+    :param path: PNG file.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for preset, runs in curves.items():
+        series = [rows for rows in runs.values() if rows]
+        if not series:
+            continue
+        n = min(len(rows) for rows in series)
+        episodes = np.array([row["episode"] for row in series[0][:n]])
+        success = np.array([[row["success_rate"] for row in rows[:n]] for rows in series])
+        mean, std = success.mean(axis=0), success.std(axis=0)
+        ax.plot(episodes, mean, label=f"{preset} (n={len(series)})")
+        ax.fill_between(episodes, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.25)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("test success rate (final step)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """A Markdown table of a summary.
+
+    :param summary: The output of :func:`summarize`.
+    """
+
+    def fmt(value: Any) -> str:
+        if value is None:
+            return "–"
+        return f"{value:.2f}" if isinstance(value, float) and not float(value).is_integer() else f"{value:g}"
+
+    lines = [
+        f"### {summary['env']}",
+        "",
+        "| preset | seeds | episodes trained | mean final success | median episodes to 50 % | to 80 % | median wall s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for preset, entry in summary["presets"].items():
+        trained = [s["episodes_trained"] for s in entry["seeds"].values()]
+        lines.append(
+            f"| {preset} | {len(entry['seeds'])} | {fmt(float(min(trained)) if trained else None)} | "
+            f"{fmt(entry['mean_final_success'])} | {fmt(entry['median_episodes_to_50'])} | "
+            f"{fmt(entry['median_episodes_to_80'])} | {fmt(entry['median_wall_s'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line of the runner.
+
+    :param argv: Arguments (default ``sys.argv[1:]``).
+    """
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="FetchPush-v4")
+    parser.add_argument("--presets", nargs="+", default=["her", "cai-prio"], help="the first is the baseline")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--episodes", type=int, default=3_000)
+    parser.add_argument("--out", default="results/sample_efficiency")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (one per core)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every new run")
+    parser.add_argument("--summarize-only", action="store_true", help="only collect the existing runs")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, about a minute")
+    args = parser.parse_args(argv)
+    overrides = list(args.set)
+    if args.smoke:
+        args.episodes = min(args.episodes, 12)
+        args.seeds = args.seeds[:2]
+        overrides = SMOKE_OVERRIDES + overrides
+    out = Path(args.out)
+    runs_dir = out / "runs"
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(preset, seed) for seed in args.seeds for preset in args.presets]
+    if not args.summarize_only:
+        start = time.time()
+        with ThreadPoolExecutor(max_workers=args.workers) as pool:
+            codes = list(
+                pool.map(lambda job: launch(args.env, job[0], job[1], args.episodes, runs_dir, overrides, args.threads), jobs)
+            )
+        print(f"{len(jobs)} runs, exit codes {codes}, {time.time() - start:.0f} s")
+        if any(codes):
+            print(f"some runs failed: see the logs in {runs_dir}", file=sys.stderr)
+    summary = summarize(args.env, args.presets, args.seeds, runs_dir, out)
+    print(summary_markdown(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
