@@ -1,0 +1,375 @@
+"""Exact ground-truth influence labels for the MuJoCo Fetch environments, by counterfactual simulation.
+
+"The agent has influence on the object in state s" means: some action moves the object to a different next position
+than another action would (cai-method.md §4). A simulator can check this directly instead of guessing it from
+distances and contact forces as the reference does: save the full simulator state, run one step for each of a fixed
+set of probe actions, restore, and compare where the object ends up.
+
+Exactness needs care (sb3-integration.md, "gymnasium-robotics Fetch"):
+
+* only ``mujoco.mj_copyData`` restores a Fetch state bit-exactly: Fetch's mocap control reads *derived* quantities
+  (``data.xpos``) left by the previous step, which ``mj_getState``/``mj_setState`` or qpos/qvel copies do not keep;
+* Python-side state that ``step`` changes (FetchRotTable's phase counter) is saved too, through the env's
+  ``get_python_state``/``set_python_state`` methods when it has them;
+* the probes never touch ``np_random``, so a labelled run follows exactly the same trajectory as an unlabelled one.
+
+The probes are compared with *each other*, not with the current position, so motion the agent does not cause (the
+FetchRotTable table turning the object, a falling or sliding object) is not counted as influence.
+"""
+
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+__all__ = [
+    "DEFAULT_SCREEN_DISTANCE",
+    "DEFAULT_TOLERANCE",
+    "EnvSnapshot",
+    "InfluenceLabelWrapper",
+    "counterfactual_object_positions",
+    "default_probe_actions",
+    "gripper_object_contact",
+    "has_influence",
+    "probe_spread",
+    "restore",
+    "snapshot",
+]
+
+#: Default tolerance (m) on the spread of the probes' next object positions. Measured numerical noise between probes
+#: that do not touch the object is below 1e-9 m (docs/environments_fetch.md), while a touch that moves the object at
+#: all moves it by well over 1e-3 m in almost every case, so 1e-4 m sits five orders of magnitude above the noise.
+DEFAULT_TOLERANCE = 1e-4
+
+#: Reach margin (m) of the contact screen: no robot geom moved more than 0.093 m (centre displacement + bounding
+#: radius x rotation angle, an upper bound for every surface point) in one step over 3,000 random, corner and
+#: bang-bang reversal steps of FetchPickAndPlace (docs/environments_fetch.md); 0.12 m leaves 29 % headroom, which
+#: also covers the one-substep staleness of ``geom_xpos`` after ``mj_step``.
+DEFAULT_SCREEN_DISTANCE = 0.12
+#: Extra speed (m/s) allowed to the object on top of its current speed when bounding how far it can move in a step
+#: without the robot (gravity is added separately; the FetchRotTable table moves a block at < 0.45 m/s).
+OBJECT_EXTRA_SPEED = 0.5
+
+#: Names of the bodies that count as "gripper" for ``is_contact``.
+GRIPPER_BODIES = ("robot0:gripper_link", "robot0:r_gripper_finger_link", "robot0:l_gripper_finger_link")
+OBJECT_BODY = "object0"
+OBJECT_JOINT = "object0:joint"
+
+
+def default_probe_actions() -> np.ndarray:
+    """Return the default probe set, shape ``(23, 4)``.
+
+    * zero (the reference, first);
+    * the gripper alone at -1 and +1;
+    * each movement axis at -1 and +1, each with the gripper at -1 and at +1 (12): the extremes of every axis, and a
+      push along an axis while the fingers open toward or close on the object;
+    * the eight corners of the movement cube, the gripper alternating -1/+1: they reach furthest along every
+      diagonal (no action in [-1, 1]^3 moves the gripper further along any direction than the corner on that
+      side), catching touches the axis probes miss.
+
+    With only zero and the ±1 axis extremes (9 probes), about 10 % of the states where some uniform random action
+    moves the object were labelled negative; with this set the brute-force disagreement is the few tenths of a
+    percent reported in docs/environments_fetch.md.
+    """
+    probes = [np.zeros(4), np.array([0.0, 0.0, 0.0, -1.0]), np.array([0.0, 0.0, 0.0, 1.0])]
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            for grip in (-1.0, 1.0):
+                a = np.zeros(4)
+                a[axis], a[3] = sign, grip
+                probes.append(a)
+    corners = np.array(np.meshgrid([1.0, -1.0], [1.0, -1.0], [1.0, -1.0], indexing="ij")).reshape(3, -1).T
+    for i, corner in enumerate(corners):
+        probes.append(np.append(corner, -1.0 if i % 2 == 0 else 1.0))
+    return np.array(probes)
+
+
+@dataclass
+class EnvSnapshot:
+    """Everything needed to put a MuJoCo robot env back exactly where it was.
+
+    :param data: a full copy of ``mjData`` (``mujoco.mj_copyData``), including derived quantities and warm starts.
+    :param python_state: what the env's ``get_python_state()`` returned, or ``None`` if it has none.
+    :param goal: the env's goal (unchanged by ``step``; kept so a snapshot also undoes a reset).
+    :param rng_state: the ``np_random`` bit-generator state, or ``None`` when not requested.
+    """
+
+    data: mujoco.MjData
+    python_state: dict[str, Any] | None
+    goal: np.ndarray
+    rng_state: dict[str, Any] | None
+
+
+def snapshot(env: gym.Env, *, include_rng: bool = True, into: EnvSnapshot | None = None) -> EnvSnapshot:
+    """Save the complete simulation state of a MuJoCo robot env (any wrappers are looked through).
+
+    :param env: a gymnasium-robotics ``MujocoRobotEnv`` (Fetch) or FetchRotTable, wrapped or not.
+    :param include_rng: also save ``np_random``'s state, so that a restore undoes resets too. Labelling leaves it out:
+        the probes do not draw random numbers, and not restoring it keeps that claim testable.
+    :param into: a snapshot to overwrite instead of allocating a new ``MjData`` (allocation costs more than the copy).
+    """
+    u: Any = env.unwrapped
+    if into is None:
+        data_copy = mujoco.MjData(u.model)
+    else:
+        data_copy = into.data
+    mujoco.mj_copyData(data_copy, u.model, u.data)
+    python_state = u.get_python_state() if hasattr(u, "get_python_state") else None
+    rng_state = u.np_random.bit_generator.state if include_rng else None
+    goal = np.array(u.goal, copy=True)
+    if into is None:
+        return EnvSnapshot(data=data_copy, python_state=python_state, goal=goal, rng_state=rng_state)
+    into.python_state, into.goal, into.rng_state = python_state, goal, rng_state
+    return into
+
+
+def restore(env: gym.Env, snap: EnvSnapshot) -> None:
+    """Put ``env`` back into the state saved by :func:`snapshot` (bit-exact).
+
+    :param env: the env the snapshot was taken from (or one built from the same model).
+    :param snap: the saved state.
+    """
+    u: Any = env.unwrapped
+    mujoco.mj_copyData(u.data, u.model, snap.data)
+    if snap.python_state is not None:
+        u.set_python_state(snap.python_state)
+    u.goal = snap.goal.copy()
+    if snap.rng_state is not None:
+        u.np_random.bit_generator.state = snap.rng_state
+
+
+def _object_qpos_adr(model: mujoco.MjModel) -> int:
+    joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)
+    if joint_id < 0:
+        raise ValueError(f"the model has no joint {OBJECT_JOINT!r}: influence labels need an env with an object")
+    return int(model.jnt_qposadr[joint_id])
+
+
+def _simulate_step(u: Any, action: np.ndarray) -> None:
+    """Advance the sim by one env step exactly as ``BaseRobotEnv.step`` does, without observation or reward."""
+    a = np.clip(action, u.action_space.low, u.action_space.high)
+    u._set_action(a)
+    u._mujoco_step(a)
+    u._step_callback()
+
+
+def counterfactual_object_positions(
+    env: gym.Env, actions: np.ndarray, snap: EnvSnapshot | None = None, qpos_adr: int | None = None
+) -> np.ndarray:
+    """Return the object's position after one step from the current state, for each action; state left unchanged.
+
+    The position is the object's free-joint position after the step's last substep (the physical next state;
+    ``achieved_goal`` reads ``site_xpos``, which MuJoCo computes before the last integration and so lags one 2 ms
+    substep behind).
+
+    :param env: the env (wrappers are looked through; ``env.unwrapped`` is simulated).
+    :param actions: ``(n_probes, 4)`` actions, clipped to the action space as ``step`` does.
+    :param snap: a scratch snapshot to reuse (saves an ``MjData`` allocation); its contents are overwritten.
+    :param qpos_adr: cached qpos address of the object joint.
+    :return: ``(n_probes, 3)`` positions.
+    """
+    u: Any = env.unwrapped
+    adr = _object_qpos_adr(u.model) if qpos_adr is None else qpos_adr
+    snap = snapshot(env, include_rng=False, into=snap)
+    actions = np.asarray(actions, dtype=np.float64).reshape(-1, 4)
+    out = np.empty((len(actions), 3))
+    try:
+        for i, a in enumerate(actions):
+            if i > 0:
+                restore(env, snap)
+            _simulate_step(u, a)
+            out[i] = u.data.qpos[adr : adr + 3]
+    finally:
+        restore(env, snap)
+    return out
+
+
+def has_influence(positions: np.ndarray, tolerance: float = DEFAULT_TOLERANCE) -> bool:
+    """Decide influence from counterfactual next positions: some two probes end more than ``tolerance`` apart.
+
+    :param positions: ``(n_probes, 3)`` from :func:`counterfactual_object_positions`.
+    :param tolerance: metres; see :data:`DEFAULT_TOLERANCE`.
+    """
+    return bool(probe_spread(positions) > tolerance)
+
+
+def probe_spread(positions: np.ndarray) -> float:
+    """Largest Euclidean distance between any two probes' next object positions (metres)."""
+    diff = positions[:, None, :] - positions[None, :, :]
+    return float(np.sqrt(np.max(np.sum(diff * diff, axis=-1))))
+
+
+def _body_geom_mask(model: mujoco.MjModel, body_names: tuple[str, ...]) -> np.ndarray:
+    body_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in body_names]
+    missing = [n for n, i in zip(body_names, body_ids, strict=True) if i < 0]
+    if missing:
+        raise ValueError(f"the model has no bodies {missing}")
+    return np.isin(model.geom_bodyid, body_ids)
+
+
+def gripper_object_contact(data: mujoco.MjData, gripper_geoms: np.ndarray, object_geoms: np.ndarray) -> bool:
+    """Whether MuJoCo's current contact list has a gripper–object pair.
+
+    :param data: the sim data (its contacts are those of the last ``mj_forward``/``mj_step`` collision pass).
+    :param gripper_geoms: boolean mask over geoms of the gripper bodies.
+    :param object_geoms: boolean mask over geoms of the object body.
+    """
+    if data.ncon == 0:
+        return False
+    pairs = data.contact.geom
+    g1, g2 = pairs[:, 0], pairs[:, 1]
+    return bool(np.any((gripper_geoms[g1] & object_geoms[g2]) | (gripper_geoms[g2] & object_geoms[g1])))
+
+
+def _robot_collision_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """Indices of the geoms of ``robot0:*`` bodies that take part in collisions."""
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or "" for b in model.geom_bodyid]
+    robot = np.array([n.startswith("robot0:") for n in names])
+    collides = (model.geom_contype | model.geom_conaffinity) > 0
+    return np.flatnonzero(robot & collides)
+
+
+class InfluenceLabelWrapper(gym.Wrapper):
+    """Add exact ``info["has_influence"]`` and ``info["is_contact"]`` to every step of a Fetch env with an object.
+
+    ``has_influence`` is about the state the step *started from*: before the real step, each probe action is
+    simulated for one step from a bit-exact snapshot, and the label is positive when the probes' next object
+    positions spread by more than ``tolerance`` (:func:`has_influence`). The state is restored before the real step,
+    so observations, rewards and ``np_random`` are exactly those of the unwrapped env.
+
+    Two shortcuts keep the cost down without changing any label:
+
+    * *contact screen*: the only way the agent can affect the object within one step is a robot–object contact (the
+      robot does not touch the table in FetchRotTable and cannot move the static PickAndPlace table). If every
+      collidable robot geom's bounding sphere is farther from the object's than ``screen_distance`` plus the most
+      the object itself can move in a step, no action can make contact, and the label is negative without
+      simulating. Probes that make no contact give bit-identical object positions (measured), so this is the
+      answer the probes would give. ``screen_distance=None`` switches the screen off.
+    * *early exit*: the spread can only grow with more probes, so probing stops at the first pair that is more than
+      ``tolerance`` apart.
+
+    ``is_contact`` is whether a gripper geom (gripper link or a finger) and the object are in MuJoCo's contact list
+    in any of the real step's substeps. The wrapper runs the substeps one ``mj_step`` at a time (bit-identical to
+    ``mj_step(..., nstep=n)``) to see the contacts of each.
+
+    Works on FetchPickAndPlace-v4, FetchPush-v4 and FetchRotTable, also inside ``gym.make``'s wrappers.
+
+    :param env: the env to label.
+    :param tolerance: metres; the default :data:`DEFAULT_TOLERANCE` is far above the measured numerical noise.
+    :param probe_actions: ``(n, 4)`` probe actions; default :func:`default_probe_actions`.
+    :param screen_distance: reach margin of the contact screen in metres (:data:`DEFAULT_SCREEN_DISTANCE`), or
+        ``None`` to always simulate the probes.
+    :param early_exit: stop probing at the first pair of probes that disagree.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        tolerance: float = DEFAULT_TOLERANCE,
+        probe_actions: np.ndarray | None = None,
+        screen_distance: float | None = DEFAULT_SCREEN_DISTANCE,
+        early_exit: bool = True,
+    ) -> None:
+        super().__init__(env)
+        u: Any = env.unwrapped
+        self.tolerance = float(tolerance)
+        self.probe_actions = default_probe_actions() if probe_actions is None else np.asarray(probe_actions, dtype=np.float64)
+        if self.probe_actions.ndim != 2 or self.probe_actions.shape[1] != 4 or len(self.probe_actions) < 2:
+            raise ValueError(f"probe_actions must have shape (n >= 2, 4), got {self.probe_actions.shape}")
+        self.screen_distance = screen_distance
+        self.early_exit = early_exit
+        model = u.model
+        self._qpos_adr = _object_qpos_adr(model)
+        self._obj_dof_adr = int(model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)])
+        self._gripper_geoms = _body_geom_mask(model, GRIPPER_BODIES)
+        self._object_geoms = _body_geom_mask(model, (OBJECT_BODY,))
+        self._object_geom_ids = np.flatnonzero(self._object_geoms)
+        self._robot_geom_ids = _robot_collision_geoms(model)
+        self._robot_reach = model.geom_rbound[self._robot_geom_ids] + model.geom_margin[self._robot_geom_ids]
+        self._object_reach = model.geom_rbound[self._object_geom_ids] + model.geom_margin[self._object_geom_ids]
+        self._object_margin = model.geom_margin[self._object_geom_ids]
+        self._scratch = snapshot(env, include_rng=False)
+        #: Next object positions of the probes simulated for the last label (fewer rows after an early exit),
+        #: or ``None`` when the screen decided it.
+        self.last_probe_positions: np.ndarray | None = None
+        #: Probes simulated so far (for cost accounting).
+        self.n_probe_steps = 0
+
+    def contact_impossible(self) -> bool:
+        """The contact screen: ``True`` when no robot geom can reach the object within the coming step.
+
+        A robot geom can touch the object only if its gap to the object is at most ``screen_distance`` (the most a
+        robot surface point moves in a step) plus the object's own travel bound ``(|v| + OBJECT_EXTRA_SPEED) dt +
+        g dt^2``. Bounding spheres (``geom_rbound`` + margin) rule out most geoms cheaply; the rest are measured
+        with ``mj_geomDistance`` (exact for primitives, convex hull for meshes) minus the geoms' margins.
+        """
+        if self.screen_distance is None:
+            return False
+        u: Any = self.env.unwrapped
+        model, data, dt = u.model, u.data, u.dt
+        speed = float(np.linalg.norm(data.qvel[self._obj_dof_adr : self._obj_dof_adr + 3]))
+        reach = self.screen_distance + (speed + OBJECT_EXTRA_SPEED) * dt + 9.81 * dt * dt
+        robot_xpos = data.geom_xpos[self._robot_geom_ids]
+        for g, obj_reach, obj_margin in zip(self._object_geom_ids, self._object_reach, self._object_margin, strict=True):
+            sphere_gaps = np.linalg.norm(robot_xpos - data.geom_xpos[g], axis=1) - self._robot_reach - obj_reach
+            for k in np.flatnonzero(sphere_gaps <= reach):
+                r = int(self._robot_geom_ids[k])
+                gap = mujoco.mj_geomDistance(model, data, r, int(g), reach + 1.0, None)
+                if gap - model.geom_margin[r] - obj_margin <= reach:
+                    return False
+        return True
+
+    def label(self) -> bool:
+        """Influence label of the current state (simulates the probes if needed; the state is left unchanged)."""
+        if self.contact_impossible():
+            self.last_probe_positions = None
+            return False
+        u: Any = self.env.unwrapped
+        adr = self._qpos_adr
+        snap = snapshot(self.env, include_rng=False, into=self._scratch)
+        positions = np.empty((len(self.probe_actions), 3))
+        n = 0
+        influence = False
+        try:
+            for i, a in enumerate(self.probe_actions):
+                if i > 0:
+                    restore(self.env, snap)
+                _simulate_step(u, a)
+                positions[i] = u.data.qpos[adr : adr + 3]
+                n = i + 1
+                if i > 0 and np.sqrt(np.max(np.sum((positions[:i] - positions[i]) ** 2, axis=1))) > self.tolerance:
+                    influence = True
+                    if self.early_exit:
+                        break
+        finally:
+            restore(self.env, snap)
+        self.n_probe_steps += n
+        self.last_probe_positions = positions[:n].copy()
+        return influence
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Label the current state, then take the real step while watching contacts in every substep."""
+        influence = self.label()
+        u: Any = self.env.unwrapped
+        model, data, n_substeps = u.model, u.data, u.n_substeps
+        gripper_geoms, object_geoms = self._gripper_geoms, self._object_geoms
+        contact = False
+
+        def stepping_with_contacts(_action: Any) -> None:
+            nonlocal contact
+            for _ in range(n_substeps):
+                mujoco.mj_step(model, data)
+                if not contact:
+                    contact = gripper_object_contact(data, gripper_geoms, object_geoms)
+
+        u._mujoco_step = stepping_with_contacts
+        try:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+        finally:
+            del u._mujoco_step
+        info = dict(info)
+        info["has_influence"] = influence
+        info["is_contact"] = contact
+        return obs, reward, terminated, truncated, info
