@@ -80,6 +80,12 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return make_config(preset, env_id, overrides)
 
 
+def _run_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The run-defining arguments of ``train`` other than ``--episodes`` (which a resume may extend)."""
+    names = ("preset", "env", "seed", "algo", "n_envs", "config", "set", "run_name")
+    return {f"--{name.replace('_', '-')}": getattr(args, name) not in (None, []) for name in names}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sb3-cai`` console script.
 
@@ -92,12 +98,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name, changes in PRESETS.items():
                 print(f"{name:16s} {yaml.safe_dump(changes, default_flow_style=True).strip()}")
             return 0
-        if args.command == "config":
-            print(yaml.safe_dump(config_from_args(args), sort_keys=False), end="")
-            return 0
         from sb3_cai import training
 
+        if args.command == "config":
+            config = config_from_args(args)
+            training.ensure_env_registered(config["env"])
+            print(yaml.safe_dump(config, sort_keys=False), end="")
+            return 0
         if args.resume is not None:
+            ignored = [flag for flag, value in _run_flags(args).items() if value]
+            if ignored:
+                raise ConfigError(
+                    f"--resume continues the saved configuration; {', '.join(ignored)} cannot change it (only --episodes)"
+                )
             extra = {"episodes": args.episodes} if args.episodes is not None else {}
             run_dir = training.resume(args.resume, progress_bar=not args.no_progress_bar, verbose=args.verbose, **extra)
         else:

@@ -17,6 +17,10 @@ import yaml
 
 Config = dict[str, Any]
 
+#: Keys whose default is a value but that also accept ``null`` (``None``): ``cai.schedule_end: null`` never stops
+#: training the model. Every other key with a non-``None`` default refuses ``null``.
+NULLABLE_KEYS = frozenset({"cai.schedule_end"})
+
 
 class ConfigError(ValueError):
     """A bad configuration key or value (the message names it)."""
@@ -53,15 +57,20 @@ def deep_update(base: Config, updates: Mapping[str, Any], *, strict: bool = True
 
 
 def coerce_value(path: str, default: Any, value: Any) -> Any:
-    """Check ``value`` against the type of ``default`` (ints are accepted for floats; ``None`` defaults accept anything).
+    """Check ``value`` against the type of ``default`` (ints are accepted for floats; ``None`` defaults accept anything;
+    ``null`` is refused unless the default is ``None`` or the key is in :data:`NULLABLE_KEYS`).
 
     :param path: Dotted key, for error messages.
     :param default: The default value whose type is expected.
     :param value: The candidate value.
     :return: The value, converted where the conversion is lossless (int -> float, list -> tuple shape kept as list).
     """
-    if default is None or value is None:
+    if default is None:
         return value
+    if value is None:
+        if path in NULLABLE_KEYS:
+            return None
+        raise ConfigError(f"Configuration key {path!r} expects a value like {default!r}; got null")
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"Configuration key {path!r} expects true/false; got {value!r}")

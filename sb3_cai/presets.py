@@ -208,6 +208,8 @@ def validate_config(config: Config) -> None:
         ("cai.model_lr", config["cai"]["model_lr"] > 0),
         ("cai.model_batch_size", config["cai"]["model_batch_size"] >= 1),
         ("cai.train_every", config["cai"]["train_every"] >= 1),
+        ("cai.first_round", config["cai"]["first_round"] >= 1),
+        ("cai.schedule_end", config["cai"]["schedule_end"] is None or config["cai"]["schedule_end"] >= 0),
         ("cai.recent_episodes", config["cai"]["recent_episodes"] >= 1),
         ("eval.every_episodes", config["eval"]["every_episodes"] >= 1),
         ("eval.n_episodes", config["eval"]["n_episodes"] >= 0),
@@ -223,7 +225,24 @@ def validate_config(config: Config) -> None:
     if not all(isinstance(h, int) and h > 0 for h in config["cai"]["hidden_sizes"]):
         raise ConfigError(f"Configuration value cai.hidden_sizes={config['cai']['hidden_sizes']!r} must be positive integers")
     schedule = config["cai"]["schedule"]
-    if not schedule or any(len(phase) != 3 for phase in schedule):
+    if not schedule or any(not isinstance(phase, (list, tuple)) or len(phase) != 3 for phase in schedule):
         raise ConfigError("Configuration value cai.schedule must be a list of [first_episode, n_minibatches, recent_fraction]")
+    from sb3_cai.schedule import CAITrainingSchedule  # pure Python: checks the phases as the callback will
+
+    try:
+        CAITrainingSchedule.from_phases(schedule, first_round=config["cai"]["first_round"], end=config["cai"]["schedule_end"])
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"Configuration value cai.schedule={schedule!r}: {error}") from error
+    newest = config["cai"]["rescore_newest_only"]
+    if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
+        raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
+    activations = ("elu", "gelu", "leaky_relu", "relu", "silu", "tanh")  # sb3_cai.influence.model.ACTIVATIONS
+    if config["cai"]["activation"].lower() not in activations:
+        raise ConfigError(f"Configuration value cai.activation={config['cai']['activation']!r}: choose one of {activations}")
+    if config["cai"]["active"] and config["cai"]["active_eps"] + config["agent"]["random_eps"] > 1:
+        raise ConfigError(
+            f"cai.active_eps + agent.random_eps = {config['cai']['active_eps'] + config['agent']['random_eps']} "
+            "exceeds 1 (both are per-step probabilities)"
+        )
     if config["cai"]["bonus"] is False and config["cai"]["extrinsic_scale"] != 1.0:
         raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")

@@ -337,6 +337,7 @@ def train(config: Config, log_dir: str | Path = "runs", run_name: str | None = N
     :param verbose: Print evaluation results.
     :return: The run directory.
     """
+    episode_length(config["env"])  # an unknown env (or one without a time limit) fails before the run dir exists
     run_dir = _prepare_run_dir(log_dir, run_name or default_run_name(config))
     save_yaml(config, run_dir / CONFIG_FILE)
     th.set_num_threads(config["torch_threads"])
@@ -449,6 +450,8 @@ def _learn(
             reset_num_timesteps=episodes_done == 0,
             tb_log_name="run",
         )
+        # SB3 writes recorded values at its next dump; the last CAI round and checkpoint would otherwise be lost.
+        agent.logger.dump(agent.num_timesteps)
     finally:
         eval_env.close()
         agent.get_env().close()  # type: ignore[union-attr]
