@@ -24,14 +24,16 @@ from gymnasium import spaces
 from sb3_cai.influence import CAIModel, CAIScorer
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up (allocator, thread pool, kernels)
-    times = []
+def interleaved_medians(first: Callable[[], object], second: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Median wall-clock seconds of each workload, alternating them so that both see the same machine load."""
+    first(), second()  # warm-up (allocator, thread pool, kernels)
+    times: tuple[list[float], list[float]] = ([], [])
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for fn, bucket in ((first, times[0]), (second, times[1])):
+            start = time.perf_counter()
+            fn()
+            bucket.append(time.perf_counter() - start)
+    return statistics.median(times[0]), statistics.median(times[1])
 
 
 def make_model(obs_dim: int, action_dim: int, target_dim: int, hidden: tuple[int, ...]) -> CAIModel:
@@ -77,8 +79,9 @@ def bench_one(obs_dim: int, args: argparse.Namespace) -> None:
     space = spaces.Box(-1.0, 1.0, (args.action_dim,), dtype=np.float32)
     scorer = CAIScorer(model, space, n_actions=args.n_actions, seed=0, chunk_size=args.chunk_size)
     obs = np.random.default_rng(0).normal(size=(args.n_states, obs_dim)).astype(np.float32)
-    t_score = median_seconds(lambda: scorer(obs), args.repeats)
-    t_matmul = median_seconds(matmul_workload(model, args.n_states, scorer.chunk_size, args.n_actions), args.repeats)
+    t_score, t_matmul = interleaved_medians(
+        lambda: scorer(obs), matmul_workload(model, args.n_states, scorer.chunk_size, args.n_actions), args.repeats
+    )
     score_rate, matmul_rate = args.n_states / t_score, args.n_states / t_matmul
     gflops = flops_per_state(model, args.n_actions) * matmul_rate / 1e9
     print(
@@ -109,7 +112,8 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, runs in a few seconds")
     args = parser.parse_args()
     if args.smoke:
-        args.obs_dims, args.hidden, args.n_states, args.repeats, args.time_transitions = [25], [64, 64], 256, 2, 0
+        args.obs_dims, args.hidden, args.n_states, args.repeats, args.time_transitions = [25], [64, 64], 128, 1, 0
+        args.threads = 1  # the test-suite runs it beside other processes
     th.set_num_threads(args.threads)
     print(
         f"torch {th.__version__}, {th.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
