@@ -1,0 +1,57 @@
+"""Smoke runs of the influence-detection benchmark and example at tiny sizes (every stage, a few seconds of compute)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str], cwd: Path) -> str:
+    env = dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1")
+    result = subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, f"{args} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result.stdout
+
+
+def test_benchmark_smoke_every_stage_and_resume(tmp_path: Path) -> None:
+    """Data (agent + labelled chunks), models, eval and report on 1D-Slide; a second run finds everything cached."""
+    script = str(ROOT / "benchmarks" / "influence_detection.py")
+    common = [
+        "--env",
+        "OneDSlide-v0",
+        "--smoke",
+        "--seeds",
+        "1",
+        "--out",
+        str(tmp_path / "out"),
+        "--cache",
+        str(tmp_path / "cache"),
+    ]
+    _run([script, *common], cwd=tmp_path)
+    out = tmp_path / "out" / "smoke" / "OneDSlide-v0"
+    for name in ("summary.md", "summary.json", "metrics.json", "curves.png", "k_noise.png", "data_summary.json", "run.json"):
+        assert (out / name).is_file(), name
+    rows = json.loads((out / "metrics.json").read_text())
+    methods = {r["method"] for r in rows}
+    assert {"cai_k8", "cai_k16", "cai_k32", "cai_k64", "entropy", "contact_flag"} <= methods
+    assert {r["noise"] for r in rows} == {0.0, 0.05, 0.1, 0.2}
+    data = json.loads((out / "data_summary.json").read_text())
+    assert data["test"]["random"]["episodes"] > 0 and data["test"]["agent"]["episodes"] > 0
+    models = sorted((tmp_path / "cache" / "smoke" / "OneDSlide-v0" / "models").glob("*.pt"))
+    mtimes = [m.stat().st_mtime for m in models]
+    # Resume: every stage is cached, so nothing is retrained.
+    _run([script, *common, "--stages", "data,models,eval"], cwd=tmp_path)
+    assert [m.stat().st_mtime for m in models] == mtimes
+
+
+def test_example_runs(tmp_path: Path) -> None:
+    """The user-facing example at tiny sizes writes its figure and prints both metrics."""
+    png = tmp_path / "example.png"
+    stdout = _run(
+        [str(ROOT / "examples" / "influence_detection.py"), "--episodes", "10", "--batches", "5", "--out", str(png)], tmp_path
+    )
+    assert png.is_file()
+    assert "CAI (K=64): ROC-AUC" in stdout and "predictive entropy: ROC-AUC" in stdout
