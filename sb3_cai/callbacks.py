@@ -79,7 +79,8 @@ class CAIModelTrainingCallback(BaseCallback):
     :param cai_model: forward model to train; built from the env when ``None`` (``model`` is SB3's algorithm here)
     :param scorer: scorer over ``cai_model``; built when ``None`` (``n_actions`` uniform candidates)
     :param trainer: trainer of ``cai_model``; built when ``None`` (``trainer_kwargs``)
-    :param schedule: when and how much to train; the paper's when ``None``
+    :param schedule: when and how much to train; the paper's when ``None``; a dict is read with
+        :meth:`CAITrainingSchedule.from_dict` (the form rl-zoo3 and YAML files pass)
     :param model_kwargs: architecture arguments of a built :class:`~sb3_cai.influence.model.CAIModel`
         (``hidden_sizes``, ``activation``, ...)
     :param target_scale: factor on Δ achieved goal (50 on Fetch, 1 on 1D-Slide), for a built model
@@ -113,7 +114,7 @@ class CAIModelTrainingCallback(BaseCallback):
         cai_model: CAIModel | None = None,
         scorer: CAIScorer | None = None,
         trainer: CAIModelTrainer | None = None,
-        schedule: CAITrainingSchedule | None = None,
+        schedule: CAITrainingSchedule | dict[str, Any] | None = None,
         model_kwargs: dict[str, Any] | None = None,
         target_scale: float = 1.0,
         n_actions: int = 32,
@@ -142,6 +143,8 @@ class CAIModelTrainingCallback(BaseCallback):
         self.cai_model = cai_model
         self.scorer = scorer
         self.trainer = trainer
+        if isinstance(schedule, dict):  # plain data, as rl-zoo3 and YAML configs pass it
+            schedule = CAITrainingSchedule.from_dict(schedule)
         self.schedule = schedule if schedule is not None else CAITrainingSchedule.paper()
         self.model_kwargs = dict(model_kwargs or {})
         self.target_scale = float(target_scale)

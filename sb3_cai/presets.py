@@ -145,6 +145,55 @@ def uses_cai_model(config: Config) -> bool:
     return cai["prioritization"] != "uniform" or bool(cai["bonus"]) or bool(cai["active"])
 
 
+def training_callback_kwargs(config: Config) -> dict[str, Any]:
+    """Keyword arguments of :class:`~sb3_cai.callbacks.CAIModelTrainingCallback` for a configuration, as plain data
+    (the schedule as the dict form of :class:`~sb3_cai.schedule.CAITrainingSchedule`), so that the zoo can save them.
+
+    :param config: A configuration from :func:`make_config`.
+    """
+    cai = config["cai"]
+    return {
+        "schedule": {
+            "phases": [list(phase) for phase in cai["schedule"]],
+            "first_round": cai["first_round"],
+            "train_every": cai["train_every"],
+            "end": cai["schedule_end"],
+            "batch_size": cai["model_batch_size"],
+            "recent_episodes": cai["recent_episodes"],
+        },
+        "model_kwargs": {"hidden_sizes": list(cai["hidden_sizes"]), "activation": cai["activation"]},
+        "target_scale": cai["target_scale"],
+        "n_actions": cai["n_actions"],
+        "learning_rate": cai["model_lr"],
+        "early_stopping": cai["early_stopping"],
+        "rescore_newest_only": cai["rescore_newest_only"],
+    }
+
+
+def exploration_callback_kwargs(config: Config) -> dict[str, Any] | None:
+    """Keyword arguments of :class:`~sb3_cai.callbacks.ActiveExplorationCallback` (``None``: no exploration callback,
+    i.e. neither active exploration nor random ε).
+
+    :param config: A configuration from :func:`make_config`.
+    """
+    cai = config["cai"]
+    active_eps = cai["active_eps"] if cai["active"] else 0.0
+    if active_eps == 0 and config["agent"]["random_eps"] == 0:
+        return None
+    return {"eps": active_eps, "random_eps": config["agent"]["random_eps"], "n_candidates": cai["n_candidates"]}
+
+
+def bonus_wrapper_kwargs(config: Config) -> dict[str, float] | None:
+    """Keyword arguments of :class:`~sb3_cai.wrappers.CAIBonusWrapper` (``None`` when the bonus is off).
+
+    :param config: A configuration from :func:`make_config`.
+    """
+    cai = config["cai"]
+    if not cai["bonus"]:
+        return None
+    return {key: cai[key] for key in ("bonus_scale", "max_score", "reward_max", "extrinsic_scale")}
+
+
 def env_short_id(env_id: str) -> str:
     """The env id without a ``module:`` prefix (``"cai_envs:OneDSlide-v0"`` -> ``"OneDSlide-v0"``).
 

@@ -33,7 +33,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from sb3_cai.config import Config, ConfigError, RunError, load_yaml, save_yaml
 from sb3_cai.evaluation import EpisodeEvalCallback
-from sb3_cai.presets import uses_cai_model
+from sb3_cai.presets import bonus_wrapper_kwargs, exploration_callback_kwargs, training_callback_kwargs, uses_cai_model
 
 CONFIG_FILE = "config.yaml"
 RESULTS_FILE = "results.csv"
@@ -93,16 +93,7 @@ def make_env_factory(env_id: str, seed: int, config: Config | None = None) -> Ca
     :param config: The run configuration; when given and ``cai.bonus`` is on, the env is wrapped in
         :class:`~sb3_cai.wrappers.CAIBonusWrapper` (training env only; evaluation envs get ``None``).
     """
-    bonus_kwargs: dict[str, float] | None = None
-    if config is not None and config["cai"]["bonus"]:
-        cai = config["cai"]
-        bonus_kwargs = {
-            "bonus_scale": cai["bonus_scale"],
-            "max_score": cai["max_score"],
-            "reward_max": cai["reward_max"],
-            "extrinsic_scale": cai["extrinsic_scale"],
-        }
-    return _EnvFactory(env_id, bonus_kwargs)
+    return _EnvFactory(env_id, bonus_wrapper_kwargs(config) if config is not None else None)
 
 
 class _EnvFactory:
@@ -197,39 +188,17 @@ def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallba
     :return: ``(training_callback, exploration_callback)``; either may be ``None``.
     """
     from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
-    from sb3_cai.schedule import CAITrainingSchedule
 
-    cai = config["cai"]
     training_callback: BaseCallback | None = None
     if uses_cai_model(config):
-        schedule = CAITrainingSchedule.from_phases(
-            cai["schedule"],
-            first_round=cai["first_round"],
-            train_every=cai["train_every"],
-            end=cai["schedule_end"],
-            batch_size=cai["model_batch_size"],
-            recent_episodes=cai["recent_episodes"],
-        )
+        device = config["agent"]["device"]
         training_callback = CAIModelTrainingCallback(
-            schedule=schedule,
-            model_kwargs={"hidden_sizes": tuple(cai["hidden_sizes"]), "activation": cai["activation"]},
-            target_scale=cai["target_scale"],
-            n_actions=cai["n_actions"],
-            learning_rate=cai["model_lr"],
-            early_stopping=cai["early_stopping"],
-            rescore_newest_only=cai["rescore_newest_only"],
-            device=config["agent"]["device"] if config["agent"]["device"] != "auto" else None,
-            seed=config["seed"],
+            **training_callback_kwargs(config), device=None if device == "auto" else device, seed=config["seed"]
         )
+    exploration_kwargs = exploration_callback_kwargs(config)
     exploration_callback: BaseCallback | None = None
-    active_eps = cai["active_eps"] if cai["active"] else 0.0
-    if active_eps > 0 or config["agent"]["random_eps"] > 0:
-        exploration_callback = ActiveExplorationCallback(
-            eps=active_eps,
-            random_eps=config["agent"]["random_eps"],
-            n_candidates=cai["n_candidates"],
-            seed=config["seed"] + 1,
-        )
+    if exploration_kwargs is not None:
+        exploration_callback = ActiveExplorationCallback(**exploration_kwargs, seed=config["seed"] + 1)
     return training_callback, exploration_callback
 
 

@@ -15,7 +15,13 @@ from __future__ import annotations
 from typing import Any
 
 from sb3_cai.config import Config
-from sb3_cai.presets import make_config, uses_cai_model
+from sb3_cai.presets import (
+    bonus_wrapper_kwargs,
+    exploration_callback_kwargs,
+    make_config,
+    training_callback_kwargs,
+    uses_cai_model,
+)
 
 #: The envs that get hyperparameters (FetchRotTable and 1D-Slide need ``--gym-packages cai_envs``).
 ZOO_ENVS: dict[str, int] = {
@@ -61,44 +67,18 @@ def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
     }
     if agent["norm_obs"]:
         params["normalize"] = f"dict(norm_obs=True, norm_reward=False, clip_obs={agent['clip_obs']!r})"
-    if cai["bonus"]:
-        bonus = {key: cai[key] for key in ("bonus_scale", "max_score", "reward_max", "extrinsic_scale")}
+    bonus = bonus_wrapper_kwargs(config)
+    if bonus is not None:
         params["env_wrapper"] = [{"sb3_cai.wrappers.CAIBonusWrapper": bonus}]
     callbacks: list[dict[str, Any]] = []
     if uses_cai_model(config):
         callbacks.append({"sb3_cai.callbacks.CAIModelTrainingCallback": training_callback_kwargs(config)})
-    active_eps = cai["active_eps"] if cai["active"] else 0.0
-    if active_eps > 0 or agent["random_eps"] > 0:
-        exploration = {"eps": active_eps, "random_eps": agent["random_eps"], "n_candidates": cai["n_candidates"]}
+    exploration = exploration_callback_kwargs(config)
+    if exploration is not None:
         callbacks.append({"sb3_cai.callbacks.ActiveExplorationCallback": exploration})
     if callbacks:
         params["callback"] = callbacks
     return params
-
-
-def training_callback_kwargs(config: Config) -> dict[str, Any]:
-    """Keyword arguments of :class:`~sb3_cai.callbacks.CAIModelTrainingCallback` for a configuration, as plain data
-    (the schedule as the dict form of :class:`~sb3_cai.schedule.CAITrainingSchedule`), so that the zoo can save them.
-
-    :param config: A configuration from :func:`sb3_cai.presets.make_config`.
-    """
-    cai = config["cai"]
-    return {
-        "schedule": {
-            "phases": [list(phase) for phase in cai["schedule"]],
-            "first_round": cai["first_round"],
-            "train_every": cai["train_every"],
-            "end": cai["schedule_end"],
-            "batch_size": cai["model_batch_size"],
-            "recent_episodes": cai["recent_episodes"],
-        },
-        "model_kwargs": {"hidden_sizes": list(cai["hidden_sizes"]), "activation": cai["activation"]},
-        "target_scale": cai["target_scale"],
-        "n_actions": cai["n_actions"],
-        "learning_rate": cai["model_lr"],
-        "early_stopping": cai["early_stopping"],
-        "rescore_newest_only": cai["rescore_newest_only"],
-    }
 
 
 def zoo_hyperparams(preset: str) -> dict[str, dict[str, Any]]:
