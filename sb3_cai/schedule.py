@@ -78,8 +78,7 @@ class CAITrainingSchedule:
 
     def __post_init__(self) -> None:
         phases = tuple(
-            p if isinstance(p, TrainingPhase) else TrainingPhase(int(p[0]), int(p[1]), float(p[2]))
-            for p in self.phases
+            p if isinstance(p, TrainingPhase) else TrainingPhase(int(p[0]), int(p[1]), float(p[2])) for p in self.phases
         )
         object.__setattr__(self, "phases", phases)
         if not phases or phases[0].start_episode != 0:
