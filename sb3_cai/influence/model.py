@@ -295,13 +295,18 @@ class CAIModel(nn.Module):
         weight, bias = first.weight, first.bias
         # W [s; a] + b = (W_s s + b) + W_a a: the observation part is shared by the K actions.
         obs_part = F.linear(obs, weight[:, : self.obs_dim], bias)  # (N, H)
-        action_part = actions.reshape(n_states * n_actions, self.action_dim) @ weight[:, self.obs_dim :].t()
+        action_weight = weight[:, self.obs_dim :].t().contiguous()  # (A, H), tiny; a strided operand is slower
+        action_part = actions.reshape(n_states * n_actions, self.action_dim) @ action_weight
         x = action_part.view(n_states, n_actions, -1).add_(obs_part.unsqueeze(1)).view(n_states * n_actions, -1)
         x = _activate(self.activations[0], x)
         for layer, activation in zip(self.hidden[1:], self.activations[1:], strict=True):
             x = _activate(activation, layer(x))
-        mean, var = self._heads(x)
-        return mean.view(n_states, n_actions, -1), var.view(n_states, n_actions, -1)
+        # Both heads in one matrix product: a (rows × 256) @ (256 × 2D) product instead of two skinny ones.
+        weight = th.cat([self.mean_head.weight, self.var_head.weight])
+        bias = th.cat([self.mean_head.bias, self.var_head.bias])
+        mean, var_head = F.linear(x, weight, bias).split(self.target_dim, dim=-1)
+        var = self._variance(var_head)
+        return mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
 
     def _normalize_split(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Eval-mode input BatchNorm applied to the observation and the action parts separately (it is per-feature)."""
