@@ -302,9 +302,9 @@ class CAIModel(nn.Module):
         for layer, activation in zip(self.hidden[1:], self.activations[1:], strict=True):
             x = _activate(activation, layer(x))
         # Both heads in one matrix product: a (rows × 256) @ (256 × 2D) product instead of two skinny ones.
-        weight = th.cat([self.mean_head.weight, self.var_head.weight])
-        bias = th.cat([self.mean_head.bias, self.var_head.bias])
-        mean, var_head = F.linear(x, weight, bias).split(self.target_dim, dim=-1)
+        head_weight = th.cat([self.mean_head.weight, self.var_head.weight])
+        head_bias = th.cat([self.mean_head.bias, self.var_head.bias])
+        mean, var_head = F.linear(x, head_weight, head_bias).split(self.target_dim, dim=-1)
         var = self._variance(var_head)
         return mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
 
