@@ -18,7 +18,6 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.napoleon",
     "sphinx.ext.viewcode",
-    "sphinx_autodoc_typehints",
 ]
 source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 myst_enable_extensions = ["colon_fence", "dollarmath"]
@@ -27,8 +26,6 @@ exclude_patterns = ["_build", "Thumbs.db", ".DS_Store", "make_*.py"]
 autodoc_member_order = "bysource"
 autodoc_default_options = {"members": True, "show-inheritance": True}
 autodoc_typehints = "description"
-always_document_param_types = False
-typehints_fully_qualified = False
 suppress_warnings = ["myst.header"]
 nitpicky = False
 

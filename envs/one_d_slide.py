@@ -228,7 +228,7 @@ class OneDSlideEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
     An agent (mass 1) and an object (mass 0.5) on the line [-5, 5]. The agent accelerates with ``action * 5``; a wall
     at x = -0.5 stops the agent but not the object, so the agent must hit the object hard enough for it to slide
-    into the goal zone (|obj - goal| <= 0.5) against friction. Rewards are sparse (-1 / 0) and the episode never
+    into the goal zone (``|obj - goal| <= 0.5``) against friction. Rewards are sparse (-1 / 0) and the episode never
     terminates (HER needs that); ``gym.make("cai_envs:OneDSlide-v0")`` truncates after 30 steps. A directly
     constructed env never truncates itself.
 
@@ -304,7 +304,7 @@ class OneDSlideEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     def compute_reward(
         achieved_goal: np.ndarray, desired_goal: np.ndarray, info: dict[str, Any] | list[dict[str, Any]] | None
     ) -> np.ndarray:
-        """Sparse reward -1[|achieved - desired| > 0.5], vectorized over leading dimensions (as HER calls it).
+        """Sparse reward ``-1[|achieved - desired| > 0.5]``, vectorized over leading dimensions (as HER calls it).
 
         :param achieved_goal: (1,) or (B, 1) object positions.
         :param desired_goal: (1,) or (B, 1) goals, broadcastable against ``achieved_goal``.

@@ -25,7 +25,7 @@ from sb3_cai.priorities import (
     validate_prioritization,
 )
 
-#: A score function maps a batch of raw ``observation`` arrays, shape (N, *obs_shape), to CAI scores, shape (N,).
+#: A score function maps a batch of raw ``observation`` arrays, shape ``(N, *obs_shape)``, to CAI scores, shape (N,).
 ScoreFn = Callable[[np.ndarray], Any]
 
 #: Name of the attribute a training env exposes (e.g. :class:`sb3_cai.CAIBonusWrapper`) to ask for scores in the
@@ -94,7 +94,7 @@ class CAIHerReplayBuffer(HerReplayBuffer):
     :param prioritization: ``"rank"`` (default, the paper's), ``"proportional"``
         (``p_i ∝ (max(score_i, 0) + 1e-6)^alpha``) or ``"uniform"`` (upstream ``HerReplayBuffer`` sampling)
     :param alpha: Priority exponent (> 0); 1.0 is the paper's ``p ∝ 1 / rank``
-    :param score_fn: Optional callable mapping raw observations (N, *obs_shape) to scores (N,). Attached, it
+    :param score_fn: Optional callable mapping raw observations ``(N, *obs_shape)`` to scores (N,). Attached, it
         scores each episode when it finishes. Prefer attaching it with :meth:`set_score_fn` (the training
         callback does): anything passed in ``replay_buffer_kwargs`` is saved with ``model.save()``
     :param score_batch_size: Observations per call of the score function
@@ -182,7 +182,7 @@ class CAIHerReplayBuffer(HerReplayBuffer):
 
         Attaching does not rescore what is stored: call :meth:`rescore` for that (the training callback does).
 
-        :param score_fn: Callable mapping raw observations (N, *obs_shape) to scores (N,), or ``None``
+        :param score_fn: Callable mapping raw observations ``(N, *obs_shape)`` to scores (N,), or ``None``
         """
         if score_fn is not None and not callable(score_fn):
             raise TypeError(f"score_fn must be callable or None, got {type(score_fn).__name__}")
