@@ -121,7 +121,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"run finished: {run_dir}")
         return 0
     except (ConfigError, RunError) as error:
-        print(f"sb3-cai: error: {error}", file=sys.stderr)
+        # One line: the first names the problem (the errors of damaged files from torch or pickle run on for a page).
+        lines = str(error).strip().splitlines() or [type(error).__name__]
+        print(f"sb3-cai: error: {lines[0]}", file=sys.stderr)
         return 2
 
 
