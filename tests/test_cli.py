@@ -1,0 +1,490 @@
+"""Tests of the ``sb3-cai`` command line: presets, config output, errors, tiny training runs and resuming.
+
+Training runs are tiny (5 warm-up episodes, 30 model minibatches per round, 32-unit networks) and run in-process
+through :func:`sb3_cai.cli.main` except where the entry point itself is under test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from stable_baselines3 import HerReplayBuffer
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from sb3_cai import cli, training
+from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
+from sb3_cai.config import parse_overrides
+from sb3_cai.presets import PRESETS, make_config
+from sb3_cai.wrappers import CAIBonusWrapper
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = "OneDSlide-v0"
+
+#: Overrides that make a run take seconds: CAI rounds at episodes 10, 15, 20, ... of 30 minibatches each.
+TINY = [
+    "agent.warmup_episodes=5",
+    "agent.gradient_steps=2",
+    "agent.batch_size=64",
+    "agent.net_arch=[32, 32]",
+    "cai.hidden_sizes=[32, 32]",
+    "cai.schedule=[[0, 30, 0.0]]",
+    "cai.first_round=10",
+    "cai.train_every=5",
+    "cai.n_actions=8",
+    "cai.n_candidates=8",
+    "cai.model_batch_size=128",
+    "eval.every_episodes=10",
+    "eval.n_episodes=2",
+    "checkpoint.every_episodes=10",
+]
+
+
+def tiny_args(*extra: str) -> list[str]:
+    """``--set`` arguments of :data:`TINY` plus ``--no-progress-bar``, followed by ``extra``."""
+    args = ["--no-progress-bar"]
+    for item in TINY:
+        args += ["--set", item]
+    return [*args, *extra]
+
+
+def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """Run ``sb3-cai ARGV`` in-process; return (exit code, stdout, stderr)."""
+    code = cli.main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# --------------------------------------------------------------------------------------------- presets and config
+
+
+def test_presets_lists_every_preset(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(["presets"], capsys)
+    assert code == 0
+    names = [line.split()[0] for line in out.strip().splitlines()]
+    assert names == list(PRESETS)
+    assert "prioritization: rank" in out.splitlines()[names.index("cai-prio")]
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_config_output_is_yaml_equal_to_make_config(preset: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(["config", "--preset", preset, "--env", ENV], capsys)
+    assert code == 0
+    assert yaml.safe_load(out) == make_config(preset, ENV)
+
+
+def test_config_overrides_files_and_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    override_file = tmp_path / "my.yaml"
+    override_file.write_text("agent:\n  gradient_steps: 40\n  learning_rate: 3.0e-4\neval:\n  n_episodes: 7\n")
+    argv = ["config", "--preset", "cai-all", "--env", "FetchPush-v4", "--seed", "3", "--episodes", "11"]
+    argv += ["--config", str(override_file), "--set", "agent.gradient_steps=5", "--set", "cai.hidden_sizes=[64, 64]"]
+    code, out, _ = run_cli(argv, capsys)
+    assert code == 0
+    expected = make_config(
+        "cai-all",
+        "FetchPush-v4",
+        {
+            "seed": 3,
+            "episodes": 11,
+            "agent": {"gradient_steps": 5, "learning_rate": 3e-4},  # --set wins over the file
+            "eval": {"n_episodes": 7},
+            "cai": {"hidden_sizes": [64, 64]},
+        },
+    )
+    config = yaml.safe_load(out)
+    assert config == expected
+    assert config["cai"]["target_scale"] == 50.0  # the env's setting survives the overrides
+
+
+def test_config_without_arguments_is_the_short_default_run(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(["config"], capsys)
+    assert code == 0
+    assert yaml.safe_load(out) == make_config(cli.DEFAULT_PRESET, cli.DEFAULT_ENV, {"episodes": cli.DEFAULT_EPISODES})
+    # With an explicit preset the budget is the env's.
+    _, out, _ = run_cli(["config", "--preset", "her"], capsys)
+    assert yaml.safe_load(out)["episodes"] == 3_000
+
+
+#: The table of docs/presets.md: prioritization, bonus, active exploration, random ε, HER relabeling.
+PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
+    "her": ("uniform", False, False, 0.3, True),
+    "cai-prio": ("rank", False, False, 0.3, True),
+    "cai-bonus": ("uniform", True, False, 0.3, True),
+    "cai-active": ("uniform", False, True, 0.0, True),
+    "cai-prio-bonus": ("rank", True, False, 0.3, True),
+    "cai-prio-active": ("rank", False, True, 0.0, True),
+    "cai-all": ("rank", True, True, 0.0, True),
+    "cai-intrinsic": ("uniform", True, False, 0.3, False),
+}
+
+
+def test_preset_table_matches_the_docs() -> None:
+    assert set(PRESET_TABLE) == set(PRESETS)
+    rows = {}
+    for line in (REPO / "docs" / "presets.md").read_text().splitlines():
+        match = re.match(r"\| `([a-z-]+)` \| (.*?) \| (.*?) \| (.*?) \|", line)
+        if match and match.group(1) in PRESETS:
+            rows[match.group(1)] = match.groups()[1:]
+    assert set(rows) == set(PRESETS)
+    for preset, (prioritization, bonus, active, _, _) in PRESET_TABLE.items():
+        doc_prio, doc_bonus, doc_active = rows[preset]
+        assert doc_prio.startswith(prioritization), preset
+        assert (doc_bonus != "–") == bonus, preset
+        assert (doc_active != "–") == active, preset
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_preset_effective_configuration_and_components(preset: str) -> None:
+    """Each preset's configuration and the components the runner builds from it follow docs/presets.md."""
+    prioritization, bonus, active, random_eps, her = PRESET_TABLE[preset]
+    config = make_config(preset, ENV, {"agent": {"net_arch": [8]}, "cai": {"hidden_sizes": [8]}})
+    assert config["cai"]["prioritization"] == prioritization
+    assert config["cai"]["bonus"] is bonus
+    assert config["cai"]["active"] is active
+    assert config["agent"]["random_eps"] == random_eps
+    assert config["her"]["enabled"] is her
+    if preset == "cai-intrinsic":
+        assert config["cai"]["extrinsic_scale"] == 0.0
+
+    env = training.make_vec_env(config)
+    try:
+        agent = training.build_agent(config, env, tensorboard_log=None)
+        buffer = agent.replay_buffer
+        uses_cai = prioritization != "uniform" or bonus or active
+        assert type(buffer) is (CAIHerReplayBuffer if uses_cai else HerReplayBuffer)
+        assert buffer.n_sampled_goal == (4 if her else 0)  # type: ignore[union-attr]
+        if uses_cai:
+            assert buffer.prioritization == prioritization  # type: ignore[union-attr]
+        assert env.has_attr("cai_bonus_enabled") is bonus  # what the buffer looks up to hand scores to the reward
+        assert agent.learning_starts == 200 * 30
+        assert (agent.gamma, agent.tau, agent.batch_size, agent.gradient_steps) == (0.98, 0.05, 256, 20)
+        assert np.allclose(agent.action_noise._sigma, 0.2)  # type: ignore[union-attr]
+    finally:
+        env.close()
+    assert _has_wrapper(training.make_env_factory(ENV, 0, config)(), CAIBonusWrapper) is bonus
+    assert not _has_wrapper(training.make_env_factory(ENV, 0, None)(), CAIBonusWrapper)  # evaluation: no bonus
+
+    training_callback, exploration = training.build_cai_callbacks(config)
+    assert isinstance(training_callback, CAIModelTrainingCallback) is uses_cai
+    assert isinstance(exploration, ActiveExplorationCallback)
+    assert exploration.eps == (0.3 if active else 0.0)
+    assert exploration.random_eps == random_eps
+
+
+def _has_wrapper(env: Any, wrapper: type) -> bool:
+    while hasattr(env, "env"):
+        if isinstance(env, wrapper):
+            return True
+        env = env.env
+    return False
+
+
+# --------------------------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--preset", "nope"], "Unknown preset 'nope'"),
+        (["--env", "NoSuchEnv-v0"], "Unknown environment 'NoSuchEnv-v0'"),
+        (["--set", "agent.no_such_key=1"], "agent.no_such_key"),
+        (["--set", "nosection.key=1"], "nosection"),
+        (["--set", "agent.learning_rate=fast"], "'agent.learning_rate' expects a number"),
+        (["--set", "agent.gradient_steps=2.5"], "'agent.gradient_steps' expects an integer"),
+        (["--set", "cai.bonus=3"], "'cai.bonus' expects true/false"),
+        (["--set", "agent.learning_rate=null"], "'agent.learning_rate'"),
+        (["--set", "agent.gamma=1.5"], "agent.gamma=1.5 is out of range"),
+        (["--set", "cai.active_eps=-0.1"], "cai.active_eps=-0.1 is out of range"),
+        (["--episodes", "0"], "episodes=0 is out of range"),
+        (["--algo", "ppo"], "algo='ppo'"),
+        (["--set", "cai.schedule=[[5, 30, 0.0]]"], "cai.schedule"),
+        (["--set", "cai.rescore_newest_only=many"], "cai.rescore_newest_only"),
+        (["--set", "cai.activation=sigmoidish"], "cai.activation"),
+        (["--set", "noequals"], "noequals"),
+    ],
+)
+def test_bad_input_is_a_clear_error(argv: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for command in ("config", "train"):
+        extra = ["--log-dir", str(tmp_path)] if command == "train" else []
+        code, out, err = run_cli([command, *argv, *extra], capsys)
+        assert code == 2, (command, out, err)
+        assert message in err, err
+        assert err.startswith("sb3-cai: error: ") and err.count("\n") == 1  # one line, no traceback
+    assert list(tmp_path.iterdir()) == []  # no run directory left behind
+
+
+def test_missing_config_file_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(["config", "--config", str(tmp_path / "absent.yaml")], capsys)
+    assert code == 2 and "absent.yaml" in err
+    (tmp_path / "bad.yaml").write_text("agent: [unclosed\n")
+    code, _, err = run_cli(["config", "--config", str(tmp_path / "bad.yaml")], capsys)
+    assert code == 2 and "bad.yaml" in err and "not valid YAML" in err
+
+
+def test_unwritable_log_dir(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    regular_file = tmp_path / "a_file"
+    regular_file.write_text("not a folder")
+    code, _, err = run_cli(["train", *tiny_args("--episodes", "2", "--log-dir", str(regular_file / "runs"))], capsys)
+    assert code == 2
+    assert "Cannot write to the log dir" in err and "a_file" in err
+
+
+# --------------------------------------------------------------------------------------------- a tiny run
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny ``cai-all`` run of 20 episodes (CAI rounds at episodes 10, 15, 20; checkpoints at 10 and 20)."""
+    log_dir = tmp_path_factory.mktemp("runs")
+    argv = ["train", "--preset", "cai-all", "--env", ENV, "--episodes", "20", "--log-dir", str(log_dir), *tiny_args()]
+    assert cli.main(argv) == 0
+    return log_dir / f"{ENV}_cai-all_s0"
+
+
+def copy_run(run_dir: Path, tmp_path: Path) -> Path:
+    """A private copy of a run directory (tests that change or extend it must not touch the shared one)."""
+    target = tmp_path / run_dir.name
+    shutil.copytree(run_dir, target)
+    return target
+
+
+def test_run_directory_contents(trained_run: Path) -> None:
+    assert yaml.safe_load((trained_run / "config.yaml").read_text()) == make_config(
+        "cai-all", ENV, {"episodes": 20, "progress_bar": False, **_tiny_overrides()}
+    )
+    checkpoint = trained_run / "checkpoint"
+    names = {"model.zip", "vecnormalize.pkl", "cai_model.pt", "replay_buffer.pkl", "state.json"}
+    assert names <= {path.name for path in checkpoint.iterdir()}
+    assert not [path for path in checkpoint.iterdir() if ".tmp" in path.name]  # atomic writes leave nothing behind
+    state = json.loads((checkpoint / "state.json").read_text())
+    assert state["episodes_done"] == 20 and state["num_timesteps"] == 20 * 30
+    lines = (trained_run / "results.csv").read_text().splitlines()
+    assert lines[0] == "episode,timesteps,success_rate,mean_return,wall_time_s"
+    assert [line.split(",")[0] for line in lines[1:]] == ["10", "20"]
+    assert len(json.loads((trained_run / "results.json").read_text())) == 2
+    assert [path.name for path in (trained_run / "tb").iterdir()] == ["run_1"]
+
+
+def _tiny_overrides() -> dict[str, Any]:
+    return parse_overrides(TINY)
+
+
+def test_existing_run_dir_needs_resume(trained_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["train", "--preset", "cai-all", "--env", ENV, "--episodes", "20", "--log-dir", str(trained_run.parent)]
+    before = (trained_run / "config.yaml").read_text()
+    code, _, err = run_cli([*argv, *tiny_args()], capsys)
+    assert code == 2
+    assert "already holds a run" in err and "--resume" in err
+    assert (trained_run / "config.yaml").read_text() == before
+
+
+def test_resume_refuses_run_flags(trained_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(["train", "--resume", str(trained_run), "--set", "agent.gradient_steps=3"], capsys)
+    assert code == 2 and "--set" in err
+
+
+def test_resume_within_the_budget_is_an_error(trained_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(["train", "--resume", str(trained_run), "--no-progress-bar"], capsys)
+    assert code == 2 and "already trained 20 of 20 episodes" in err
+
+
+def _corrupt_model_zip(checkpoint: Path) -> None:
+    path = checkpoint / "model.zip"
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda c: shutil.rmtree(c), "has no checkpoint"),
+        (lambda c: (c / "state.json").unlink(), "state.json"),
+        (_corrupt_model_zip, "model.zip"),
+        (lambda c: (c / "model.zip").write_bytes(b""), "model.zip"),
+        (lambda c: (c / "state.json").write_text("{not json"), "state.json"),
+        (lambda c: (c / "state.json").write_text('{"num_timesteps": 3}'), "state.json"),
+        (lambda c: (c / "cai_model.pt").write_bytes(os.urandom(256)), "cai_model.pt"),
+        (lambda c: (c / "cai_model.pt").unlink(), "cai_model.pt"),
+        (lambda c: (c / "vecnormalize.pkl").write_bytes(b"garbage"), "vecnormalize.pkl"),
+        (lambda c: (c / "replay_buffer.pkl").write_bytes(b"garbage"), "replay_buffer.pkl"),
+    ],
+    ids=[
+        "no-checkpoint",
+        "no-state",
+        "truncated-model",
+        "empty-model",
+        "garbage-state",
+        "state-without-counter",
+        "garbage-cai-model",
+        "no-cai-model",
+        "garbage-vecnormalize",
+        "garbage-buffer",
+    ],
+)
+def test_missing_or_corrupt_checkpoint(
+    damage: Any, message: str, trained_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run_dir = copy_run(trained_run, tmp_path)
+    damage(run_dir / "checkpoint")
+    code, _, err = run_cli(["train", "--resume", str(run_dir), "--episodes", "25", "--no-progress-bar"], capsys)
+    assert code == 2, err
+    assert message in err, err
+    assert err.startswith("sb3-cai: error: ") and err.count("\n") == 1
+
+
+def test_resume_of_a_folder_that_is_no_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(["train", "--resume", str(tmp_path / "nothing")], capsys)
+    assert code == 2 and "is not a run directory" in err
+
+
+def _nan_equal(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True))
+
+
+def test_resume_loses_nothing(
+    trained_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run_dir = copy_run(trained_run, tmp_path)
+    checkpoint = run_dir / "checkpoint"
+    saved = tmp_path / "saved_checkpoint"
+    shutil.copytree(checkpoint, saved)
+    results_before = (run_dir / "results.csv").read_text()
+    events_before = {path.name for path in (run_dir / "tb" / "run_1").iterdir()}
+
+    # What the resumed run starts from, captured when training.resume hands everything to the learning loop.
+    start: dict[str, Any] = {}
+    original_learn = training._learn
+
+    def spy(config: Any, run_dir_: Path, agent: Any, training_callback: Any, exploration: Any, **kwargs: Any) -> None:
+        buffer, norm = agent.replay_buffer, agent.get_vec_normalize_env()
+        start.update(
+            agent=agent,
+            callback=training_callback,
+            episodes_done=kwargs["episodes_done"],
+            num_timesteps=agent.num_timesteps,
+            policy={key: value.clone() for key, value in agent.policy.state_dict().items()},
+            obs_rms={key: (rms.mean.copy(), rms.var.copy(), rms.count) for key, rms in norm.obs_rms.items()},
+            buffer_size=buffer.size(),
+            transition_scores=np.array(buffer.transition_scores),
+            episode_scores=np.array(buffer.episode_scores().scores),
+            cai_weights={key: value.clone() for key, value in training_callback.cai_model.state_dict().items()},
+            cai_episodes=training_callback.n_episodes,
+            cai_rounds=training_callback.n_rounds,
+        )
+        original_learn(config, run_dir_, agent, training_callback, exploration, **kwargs)
+
+    monkeypatch.setattr(training, "_learn", spy)
+    code, _, err = run_cli(["train", "--resume", str(run_dir), "--episodes", "30", "--no-progress-bar"], capsys)
+    assert code == 0, err
+
+    # The agent's weights, the counters and the normalization statistics are the checkpoint's.
+    _, saved_params, _ = load_from_zip_file(saved / "model.zip", device="cpu")
+    assert start["episodes_done"] == 20 and start["num_timesteps"] == 20 * 30
+    saved_policy = saved_params["policy"]
+    assert set(start["policy"]) == set(saved_policy)
+    for key, value in saved_policy.items():
+        assert th.equal(start["policy"][key], value), key
+    with open(saved / "vecnormalize.pkl", "rb") as handle:
+        saved_norm = pickle.load(handle)
+    for key, rms in saved_norm.obs_rms.items():
+        mean, var, count = start["obs_rms"][key]
+        assert np.array_equal(mean, rms.mean) and np.array_equal(var, rms.var) and count == rms.count, key
+
+    # The replay buffer with its CAI scores is the saved one.
+    saved_buffer = load_from_pkl(saved / "replay_buffer.pkl")
+    assert isinstance(saved_buffer, CAIHerReplayBuffer)
+    assert start["buffer_size"] == saved_buffer.size() == 20 * 30
+    assert np.isfinite(saved_buffer.episode_scores().scores).all()
+    assert _nan_equal(start["transition_scores"], saved_buffer.transition_scores)
+    assert _nan_equal(start["episode_scores"], saved_buffer.episode_scores().scores)
+
+    # The CAI model continues: saved weights and counters at the start, two more rounds (25, 30) after.
+    saved_cai = th.load(saved / "cai_model.pt", weights_only=True)
+    for key, value in saved_cai["model_state"].items():
+        assert th.equal(start["cai_weights"][key], value), key
+    assert start["cai_episodes"] == saved_cai["counters"]["n_episodes"] == 20
+    assert start["cai_rounds"] == saved_cai["counters"]["n_rounds"] == 3
+    callback = start["callback"]
+    assert callback.n_episodes == 30 and callback.n_rounds == 5
+    final_cai = th.load(checkpoint / "cai_model.pt", weights_only=True)
+    assert final_cai["counters"]["n_episodes"] == 30 and final_cai["counters"]["n_rounds"] == 5
+    steps_before = [state["step"] for state in saved_cai["optimizer_state"]["state"].values()]
+    steps_after = [state["step"] for state in final_cai["optimizer_state"]["state"].values()]
+    assert [float(a) - float(b) for a, b in zip(steps_after, steps_before, strict=True)] == [2 * 30.0] * len(steps_before)
+
+    # The agent kept training, and the buffer grew by the new episodes.
+    assert start["agent"].num_timesteps == 30 * 30
+    assert load_from_pkl(checkpoint / "replay_buffer.pkl").size() == 30 * 30
+    assert json.loads((checkpoint / "state.json").read_text())["episodes_done"] == 30
+
+    # results.csv keeps its rows and gains one; TensorBoard continues the same run directory at the saved step.
+    results_after = (run_dir / "results.csv").read_text()
+    assert results_after.startswith(results_before)
+    assert [line.split(",")[0] for line in results_after.splitlines()[1:]] == ["10", "20", "30"]
+    assert len(json.loads((run_dir / "results.json").read_text())) == 3
+    assert [path.name for path in (run_dir / "tb").iterdir()] == ["run_1"]
+    new_events = {path.name for path in (run_dir / "tb" / "run_1").iterdir()} - events_before
+    assert len(new_events) == 1
+    accumulator = EventAccumulator(str(run_dir / "tb" / "run_1" / new_events.pop()))
+    accumulator.Reload()
+    assert min(event.step for event in accumulator.Scalars("rollout/ep_rew_mean")) > 20 * 30
+    assert [event.step for event in accumulator.Scalars("eval/success_rate")] == [30 * 30]
+    assert [event.value for event in accumulator.Scalars("cai/round")] == [4.0, 5.0]
+
+
+# --------------------------------------------------------------------------------------------- entry point, envs, algos
+
+
+def _assert_finished(run_dir: Path, episodes: int) -> dict[str, Any]:
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == episodes
+    assert (run_dir / "results.csv").read_text().splitlines()[-1].startswith(f"{episodes},")
+    return state
+
+
+def test_python_dash_m_entry_point(tmp_path: Path) -> None:
+    argv = [sys.executable, "-m", "sb3_cai", "train", "--preset", "her", "--episodes", "6", "--log-dir", str(tmp_path)]
+    argv += tiny_args("--set", "eval.every_episodes=6", "--run-name", "entry")
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "run finished" in result.stdout
+    _assert_finished(tmp_path / "entry", 6)
+    result = subprocess.run([sys.executable, "-m", "sb3_cai", "train", "--preset", "nope"], capture_output=True, text=True)
+    assert result.returncode == 2 and "Unknown preset" in result.stderr
+
+
+def test_two_envs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["train", "--preset", "cai-prio", "--n-envs", "2", "--episodes", "12", "--log-dir", str(tmp_path)]
+    code, _, err = run_cli([*argv, *tiny_args("--set", "eval.every_episodes=6")], capsys)
+    assert code == 0, err
+    run_dir = tmp_path / f"{ENV}_cai-prio_s0"
+    state = _assert_finished(run_dir, 12)
+    assert state["num_timesteps"] == 12 * 30  # counted over both envs
+    cai = th.load(run_dir / "checkpoint" / "cai_model.pt", weights_only=True)
+    assert cai["counters"]["n_episodes"] == 12 and cai["counters"]["n_rounds"] == 1  # round at 10 (crossed at 10)
+    buffer = load_from_pkl(run_dir / "checkpoint" / "replay_buffer.pkl")
+    assert buffer.n_envs == 2 and buffer.n_episodes == 12
+
+
+def test_sac(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["train", "--preset", "cai-prio", "--algo", "sac", "--episodes", "10", "--log-dir", str(tmp_path)]
+    code, _, err = run_cli([*argv, *tiny_args()], capsys)
+    assert code == 0, err
+    run_dir = tmp_path / f"{ENV}_cai-prio_s0"
+    _assert_finished(run_dir, 10)
+    data, params, _ = load_from_zip_file(run_dir / "checkpoint" / "model.zip", device="cpu")
+    assert data["num_timesteps"] == 10 * 30
+    assert "ent_coef_optimizer" in params  # a SAC checkpoint
+    assert data["replay_buffer_class"] is CAIHerReplayBuffer
