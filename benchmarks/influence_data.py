@@ -109,14 +109,14 @@ def make_plan(env_id: str, smoke: bool = False) -> DataPlan:
     """The default dataset sizes (issue section 1), or tiny ones for ``smoke``.
 
     1D-Slide: train and validation 1,000 episodes each (half random, half agent), test 4,000 (2,000 random, 2,000
-    agent), as in the paper's supplementary E; one agent (1,000 training episodes) provides the agent data of every
+    agent), as in the paper's supplementary E; one agent (600 training episodes) provides the agent data of every
     split, from different rollout seeds (the paper used separate training runs; two shared cores did not allow
     that). FetchPickAndPlace: what fits a few hours on
     two shared cores -- train 1,000 (250 random + 750 agent), validation 200 (50 + 150), test 1,000 (500 random,
     500 agent); one agent provides train and test agent data (different rollouts, different seeds).
     """
     if env_id == "OneDSlide-v0":
-        plan = DataPlan(env_id, 30, [2], 1.0, agent_episodes=1_000, snapshot_every=100, n_eval=50)
+        plan = DataPlan(env_id, 30, [2], 1.0, agent_episodes=600, snapshot_every=100, n_eval=50)
         plan.splits = {
             "train": [Part("random", 500, 1_000), Part("agent", 500, 2_000, 0)],
             "val": [Part("random", 500, 3_000), Part("agent", 500, 4_000, 0)],
@@ -440,6 +440,7 @@ def train_agent(cache: Path, plan: DataPlan, seed: int) -> Path:
         def __init__(self) -> None:
             super().__init__()
             self.recent_success: list[float] = []
+            self.start_episode = model.num_timesteps // T  # already saved by the previous sitting
 
         def _episodes(self) -> int:
             return self.model.num_timesteps // T
@@ -452,7 +453,7 @@ def train_agent(cache: Path, plan: DataPlan, seed: int) -> Path:
 
         def _on_rollout_start(self) -> None:
             episodes = self._episodes()
-            if episodes > 0 and episodes % plan.snapshot_every == 0 and episodes < plan.agent_episodes:
+            if episodes != self.start_episode and episodes % plan.snapshot_every == 0 and episodes < plan.agent_episodes:
                 self.save(episodes)
 
         def _on_training_end(self) -> None:
@@ -499,11 +500,16 @@ def train_agent(cache: Path, plan: DataPlan, seed: int) -> Path:
 # Stage 2: labelled data
 
 
-def collect_split(cache: Path, plan: DataPlan, split: str) -> None:
-    """Collect the missing chunks of one split (agents must be trained first for ``agent`` parts)."""
+def collect_split(cache: Path, plan: DataPlan, split: str, parts: tuple[str, ...] = ("random", "agent")) -> None:
+    """Collect the missing chunks of one split (agents must be trained first for ``agent`` parts).
+
+    :param parts: Which parts to collect (``random`` needs no agent, so it can run while the agent trains).
+    """
     out = cache / plan.env_id / "data" / split
     out.mkdir(parents=True, exist_ok=True)
     for part in plan.splits[split]:
+        if part.name not in parts:
+            continue
         n_chunks = -(-part.n_episodes // plan.chunk_episodes)
         for chunk in range(n_chunks):
             path = out / f"{part.name}_{chunk:04d}.npz"
@@ -587,7 +593,9 @@ def data_summary(cache: Path, plan: DataPlan) -> dict[str, Any]:
     return summary
 
 
-def build_all(cache: Path, plan: DataPlan, stages: tuple[str, ...] = ("agent", "data")) -> None:
+def build_all(
+    cache: Path, plan: DataPlan, stages: tuple[str, ...] = ("agent", "data"), parts: tuple[str, ...] = ("random", "agent")
+) -> None:
     """Run the stages for one environment (each resumes from what is on disk)."""
     th.set_num_threads(1)
     if "agent" in stages:
@@ -595,7 +603,7 @@ def build_all(cache: Path, plan: DataPlan, stages: tuple[str, ...] = ("agent", "
             train_agent(cache, plan, seed)
     if "data" in stages:
         for split in plan.splits:
-            collect_split(cache, plan, split)
+            collect_split(cache, plan, split, parts)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -604,11 +612,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", default="OneDSlide-v0", choices=ENV_IDS)
     parser.add_argument("--cache", default="results/cache/influence", type=Path)
     parser.add_argument("--stages", default="agent,data", help="comma-separated subset of agent,data")
+    parser.add_argument("--parts", default="random,agent", help="comma-separated subset of random,agent (data stage)")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes (seconds)")
     args = parser.parse_args(argv)
     plan = make_plan(args.env, smoke=args.smoke)
-    build_all(args.cache, plan, tuple(args.stages.split(",")))
-    summary = data_summary(args.cache, plan) if "data" in args.stages else {}
+    parts = tuple(args.parts.split(","))
+    build_all(args.cache, plan, tuple(args.stages.split(",")), parts)
+    summary = data_summary(args.cache, plan) if "data" in args.stages and "agent" in parts else {}
     print(json.dumps({"plan": asdict(plan), "summary": summary}, indent=1, default=str))
     return 0
 

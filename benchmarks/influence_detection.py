@@ -258,6 +258,12 @@ def model_jobs(args: argparse.Namespace) -> list[tuple[float, int]]:
     return jobs
 
 
+def my_jobs(args: argparse.Namespace) -> list[tuple[float, int]]:
+    """The share of :func:`model_jobs` this process trains and scores (``--shard I/N``: every N-th job from I)."""
+    index, count = (int(x) for x in args.shard.split("/"))
+    return model_jobs(args)[index::count]
+
+
 def model_path(cache: Path, env_id: str, noise: float, seed: int) -> Path:
     """Where the model of (noise level, seed) is stored."""
     return cache / env_id / "models" / f"noise{round(noise * 100):02d}_s{seed}.pt"
@@ -269,7 +275,7 @@ def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: Model
     val_raw = idata.load_split(args.cache, plan.env_id, "val")
     # Noise scale: each observation dimension's std over the train split (the paper used 10,000 agent episodes).
     obs_std = train_raw["obs"].reshape(-1, train_raw["obs"].shape[-1]).std(axis=0)
-    for noise, seed in model_jobs(args):
+    for noise, seed in my_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
         if path.exists():
             continue
@@ -309,20 +315,27 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
         args.cache / plan.env_id / "test_labels.npz", label=test["label"], contact=test["contact"], source=test["source"]
     )
     action_space = spaces.Box(-1.0, 1.0, shape=(test["actions"].shape[1],), dtype=np.float32)
+    for noise, seed in my_jobs(args):
+        path = model_path(args.cache, plan.env_id, noise, seed)
+        score_file = path.with_name(path.stem + "_scores.npz")
+        if score_file.exists() or not path.exists():
+            continue
+        model = CAIModel.load(path)
+        t0 = time.time()
+        scores: dict[str, np.ndarray] = {}
+        for k in K_VALUES if noise == 0 else (HEADLINE_K,):
+            scores[f"cai_k{k}"] = CAIScorer(model, action_space, n_actions=k, seed=seed)(test["obs"])
+        scores["entropy"] = CAIScorer(model, action_space, n_actions=HEADLINE_K, seed=seed).entropy(test["obs"])
+        np.savez_compressed(score_file, **scores)
+        log(f"{plan.env_id}: scored {path.name} in {time.time() - t0:.0f}s")
+    # Metrics of every model scored so far (by any shard or sitting).
     results: list[dict[str, Any]] = []
     for noise, seed in model_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
         score_file = path.with_name(path.stem + "_scores.npz")
-        k_values = K_VALUES if noise == 0 else (HEADLINE_K,)
         if not score_file.exists():
-            model = CAIModel.load(path)
-            t0 = time.time()
-            scores: dict[str, np.ndarray] = {}
-            for k in k_values:
-                scores[f"cai_k{k}"] = CAIScorer(model, action_space, n_actions=k, seed=seed).__call__(test["obs"])
-            scores["entropy"] = CAIScorer(model, action_space, n_actions=HEADLINE_K, seed=seed).entropy(test["obs"])
-            np.savez_compressed(score_file, **scores)
-            log(f"{plan.env_id}: scored {path.name} in {time.time() - t0:.0f}s")
+            log(f"{plan.env_id}: {score_file.name} not there yet; left out of metrics.json")
+            continue
         with np.load(score_file) as z:
             scores = {k: z[k] for k in z.files}
         history = json.loads(path.with_suffix(".json").read_text())
@@ -376,8 +389,8 @@ def _cell(rows: list[dict[str, Any]], key: str) -> str:
     return _fmt(*_agg(rows, key)[:2])
 
 
-def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, Any]:
-    """Tables (``summary.md``, ``summary.json``) and figures (``curves.png``, ``k_noise.png``)."""
+def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> None:
+    """``curves.png`` (ROC and PR per test subset, one line per clean model seed) and ``k_noise.png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -385,70 +398,6 @@ def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, An
     from sklearn.metrics import precision_recall_curve, roc_curve
 
     out = args.out_env
-    rows = json.loads((out / "metrics.json").read_text())
-    summary: dict[str, Any] = {"env": plan.env_id, "headline_k": HEADLINE_K, "tables": {}}
-
-    def select(**kw: Any) -> list[dict[str, Any]]:
-        return [r for r in rows if all(r[k] == v for k, v in kw.items())]
-
-    lines = [f"## {plan.env_id}", ""]
-    # Headline table: CAI (K = 64) vs entropy vs contact flag, per test subset.
-    lines += ["| method | test set | ROC-AUC | AP | seeds |", "|---|---|---|---|---|"]
-    headline = {}
-    for method, name in (
-        (f"cai_k{HEADLINE_K}", f"CAI (K = {HEADLINE_K})"),
-        ("entropy", "predictive entropy"),
-        ("contact_flag", "contact flag (privileged)"),
-    ):
-        for subset in SUBSETS:
-            sel = select(noise=0.0, method=method, subset=subset)
-            auc, ap = _agg(sel, "roc_auc"), _agg(sel, "ap")
-            headline[f"{method}/{subset}"] = {"roc_auc": auc[:2], "ap": ap[:2], "n": auc[2]}
-            lines.append(f"| {name} | {subset} | {_fmt(*auc[:2])} | {_fmt(*ap[:2])} | {auc[2]} |")
-    summary["tables"]["headline"] = headline
-    # K sweep.
-    lines += ["", "| K | ROC-AUC (all) | AP (all) | ROC-AUC (random) | AP (random) |", "|---|---|---|---|---|"]
-    ksweep = {}
-    for k in K_VALUES:
-        a, r = select(noise=0.0, method=f"cai_k{k}", subset="all"), select(noise=0.0, method=f"cai_k{k}", subset="random")
-        ksweep[k] = {
-            "all": {"roc_auc": _agg(a, "roc_auc")[:2], "ap": _agg(a, "ap")[:2]},
-            "random": {"roc_auc": _agg(r, "roc_auc")[:2], "ap": _agg(r, "ap")[:2]},
-        }
-        lines.append(f"| {k} | {_cell(a, 'roc_auc')} | {_cell(a, 'ap')} | {_cell(r, 'roc_auc')} | {_cell(r, 'ap')} |")
-    summary["tables"]["k_sweep"] = ksweep
-    # Noise robustness (train noisy, test clean).
-    lines += [
-        "",
-        "| noise (× std) | CAI ROC-AUC | CAI AP | entropy ROC-AUC | entropy AP | seeds |",
-        "|---|---|---|---|---|---|",
-    ]
-    noise_table = {}
-    for p in NOISE_LEVELS:
-        c, e = select(noise=p, method=f"cai_k{HEADLINE_K}", subset="all"), select(noise=p, method="entropy", subset="all")
-        noise_table[p] = {
-            "cai": {"roc_auc": _agg(c, "roc_auc")[:2], "ap": _agg(c, "ap")[:2]},
-            "entropy": {"roc_auc": _agg(e, "roc_auc")[:2], "ap": _agg(e, "ap")[:2]},
-            "n": len(c),
-        }
-        lines.append(
-            f"| {p:.2f} | {_cell(c, 'roc_auc')} | {_cell(c, 'ap')} | {_cell(e, 'roc_auc')} | {_cell(e, 'ap')} | {len(c)} |"
-        )
-    summary["tables"]["noise"] = noise_table
-    # Model training.
-    models = [
-        json.loads(model_path(args.cache, plan.env_id, p, s).with_suffix(".json").read_text()) | {"noise": p, "seed": s}
-        for p, s in model_jobs(args)
-    ]
-    summary["models"] = [{k: m[k] for k in ("noise", "seed", "epochs", "best_epoch", "best_mse", "wall_s")} for m in models]
-    lines += ["", "| noise | seed | epochs | best epoch | val MSE | train s |", "|---|---|---|---|---|---|"]
-    lines += [
-        f"| {m['noise']:.2f} | {m['seed']} | {m['epochs']} | {m['best_epoch']} | {m['best_mse']:.4g} | {m['wall_s']:.0f} |"
-        for m in models
-    ]
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-
     # Figures: ROC and PR per test subset, every clean seed as a line.
     labels = np.load(args.cache / plan.env_id / "test_labels.npz")
     fig, axes = plt.subplots(2, 3, figsize=(13, 8))
@@ -456,6 +405,8 @@ def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, An
     names = {f"cai_k{HEADLINE_K}": f"CAI (K={HEADLINE_K})", "entropy": "pred. entropy"}
     for seed in range(args.seeds):
         path = model_path(args.cache, plan.env_id, 0.0, seed)
+        if not path.with_name(path.stem + "_scores.npz").exists():
+            continue
         with np.load(path.with_name(path.stem + "_scores.npz")) as z:
             for method in colours:
                 for col, subset in enumerate(SUBSETS):
@@ -519,6 +470,74 @@ def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, An
     fig.tight_layout()
     fig.savefig(out / "k_noise.png", dpi=90)
     plt.close(fig)
+
+
+def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, Any]:
+    """Tables (``summary.md``, ``summary.json``) and figures (``curves.png``, ``k_noise.png``)."""
+    out = args.out_env
+    rows = json.loads((out / "metrics.json").read_text())
+    summary: dict[str, Any] = {"env": plan.env_id, "headline_k": HEADLINE_K, "tables": {}}
+
+    def select(**kw: Any) -> list[dict[str, Any]]:
+        return [r for r in rows if all(r[k] == v for k, v in kw.items())]
+
+    lines = [f"## {plan.env_id}", ""]
+    # Headline table: CAI (K = 64) vs entropy vs contact flag, per test subset.
+    lines += ["| method | test set | ROC-AUC | AP | seeds |", "|---|---|---|---|---|"]
+    headline = {}
+    for method, name in (
+        (f"cai_k{HEADLINE_K}", f"CAI (K = {HEADLINE_K})"),
+        ("entropy", "predictive entropy"),
+        ("contact_flag", "contact flag (privileged)"),
+    ):
+        for subset in SUBSETS:
+            sel = select(noise=0.0, method=method, subset=subset)
+            auc, ap = _agg(sel, "roc_auc"), _agg(sel, "ap")
+            headline[f"{method}/{subset}"] = {"roc_auc": auc[:2], "ap": ap[:2], "n": auc[2]}
+            lines.append(f"| {name} | {subset} | {_fmt(*auc[:2])} | {_fmt(*ap[:2])} | {auc[2]} |")
+    summary["tables"]["headline"] = headline
+    # K sweep.
+    lines += ["", "| K | ROC-AUC (all) | AP (all) | ROC-AUC (random) | AP (random) |", "|---|---|---|---|---|"]
+    ksweep = {}
+    for k in K_VALUES:
+        a, r = select(noise=0.0, method=f"cai_k{k}", subset="all"), select(noise=0.0, method=f"cai_k{k}", subset="random")
+        ksweep[k] = {
+            "all": {"roc_auc": _agg(a, "roc_auc")[:2], "ap": _agg(a, "ap")[:2]},
+            "random": {"roc_auc": _agg(r, "roc_auc")[:2], "ap": _agg(r, "ap")[:2]},
+        }
+        lines.append(f"| {k} | {_cell(a, 'roc_auc')} | {_cell(a, 'ap')} | {_cell(r, 'roc_auc')} | {_cell(r, 'ap')} |")
+    summary["tables"]["k_sweep"] = ksweep
+    # Noise robustness (train noisy, test clean).
+    lines += [
+        "",
+        "| noise (× std) | CAI ROC-AUC | CAI AP | entropy ROC-AUC | entropy AP | seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    noise_table = {}
+    for p in NOISE_LEVELS:
+        c, e = select(noise=p, method=f"cai_k{HEADLINE_K}", subset="all"), select(noise=p, method="entropy", subset="all")
+        noise_table[p] = {
+            "cai": {"roc_auc": _agg(c, "roc_auc")[:2], "ap": _agg(c, "ap")[:2]},
+            "entropy": {"roc_auc": _agg(e, "roc_auc")[:2], "ap": _agg(e, "ap")[:2]},
+            "n": len(c),
+        }
+        lines.append(
+            f"| {p:.2f} | {_cell(c, 'roc_auc')} | {_cell(c, 'ap')} | {_cell(e, 'roc_auc')} | {_cell(e, 'ap')} | {len(c)} |"
+        )
+    summary["tables"]["noise"] = noise_table
+    # Model training.
+    history_files = [(p, s, model_path(args.cache, plan.env_id, p, s).with_suffix(".json")) for p, s in model_jobs(args)]
+    models = [json.loads(f.read_text()) | {"noise": p, "seed": s} for p, s, f in history_files if f.exists()]
+    summary["models"] = [{k: m[k] for k in ("noise", "seed", "epochs", "best_epoch", "best_mse", "wall_s")} for m in models]
+    lines += ["", "| noise | seed | epochs | best epoch | val MSE | train s |", "|---|---|---|---|---|---|"]
+    lines += [
+        f"| {m['noise']:.2f} | {m['seed']} | {m['epochs']} | {m['best_epoch']} | {m['best_mse']:.4g} | {m['wall_s']:.0f} |"
+        for m in models
+    ]
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+
+    _figures(args, plan, select)
     return summary
 
 
@@ -563,6 +582,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=None, help="model seeds (default 5 on 1D-Slide, 3 on Fetch)")
     parser.add_argument("--noise-seeds", type=int, default=None, help="seeds per noise level (default: as --seeds)")
     parser.add_argument("--max-epochs", type=int, default=None, help="override the epoch cap of Table S1 training")
+    parser.add_argument("--shard", default="0/1", help="I/N: train and score only every N-th model from the I-th")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds; writes under <out>/smoke")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
