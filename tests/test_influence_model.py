@@ -100,7 +100,8 @@ def test_spectral_norm_where_configured(hidden_sn: bool) -> None:
 def test_initial_variance_is_about_one() -> None:
     model = CAIModel(25, 4, 3)
     th.testing.assert_close(model._variance(th.zeros(5, 3)), th.ones(5, 3))
-    _, var = model(*make_inputs(2048))
+    with th.no_grad():
+        _, var = model(*make_inputs(2048))
     mean_log_var = float(th.log(var).mean())
     assert abs(mean_log_var) < 0.3, mean_log_var
     assert float(var.min()) > 0.4 and float(var.max()) < 2.5
