@@ -23,12 +23,8 @@ Each ``.npz`` chunk holds ``obs`` (E, T+1, obs_dim) float32, ``actions`` (E, T, 
 (E, T+1, goal_dim), ``has_influence`` and ``is_contact`` (E, T) bool (the label of step ``t`` is about the state
 ``s_t`` the step starts from), ``is_success`` (E,) (final step) and ``snapshot_episode`` (E,) (-1 for random).
 
-FetchPickAndPlace labelling costs 17 extra simulated steps per step (cai_envs.InfluenceLabelWrapper). States whose
-gripper is further than ``skip_distance`` (0.16 m) from the object cannot be influenced within one step (the gripper
-moves at most 0.05 m per axis per step; in 1,500 fully labelled random-policy steps the farthest positive state was
-0.123 m and the farthest contact 0.133 m away), so they are labelled negative without simulating the probes; a random
-``audit_fraction`` of those skipped states is labelled in full anyway and every disagreement is counted and stored
-(``audit_n`` / ``audit_disagree`` in each chunk), so the shortcut is checked on the data itself.
+FetchPickAndPlace labels come from ``cai_envs.InfluenceLabelWrapper`` (up to 17 probe actions simulated from a
+bit-exact snapshot per step; its contact screen skips the probes only where no robot geom can reach the object).
 
 Run ``python benchmarks/influence_data.py --env OneDSlide-v0`` to build the data of one environment (the benchmark
 ``benchmarks/influence_detection.py`` calls the same functions).
@@ -84,8 +80,6 @@ class DataPlan:
     :param n_eval: Deterministic evaluation episodes at each snapshot.
     :param splits: ``split name -> parts``.
     :param chunk_episodes: Episodes per ``.npz`` chunk.
-    :param skip_distance: Fetch only: gripper–object distance (m) beyond which a state is labelled without probes.
-    :param audit_fraction: Fetch only: share of skipped states labelled in full to check the shortcut.
     """
 
     env_id: str
@@ -97,8 +91,6 @@ class DataPlan:
     n_eval: int
     splits: dict[str, list[Part]] = field(default_factory=dict)
     chunk_episodes: int = 50
-    skip_distance: float = 0.16
-    audit_fraction: float = 0.05
 
     def agent_seeds(self) -> list[int]:
         """Seeds of the agents some ``agent`` part needs."""
@@ -137,7 +129,7 @@ def make_plan(env_id: str, smoke: bool = False) -> DataPlan:
             "val": [Part("random", 50, 13_000), Part("agent", 150, 14_000, 0)],
             "test": [Part("random", 500, 15_000), Part("agent", 500, 16_000, 0)],
         }
-        plan.chunk_episodes, plan.skip_distance, plan.audit_fraction = 25, 0.16, 0.05
+        plan.chunk_episodes = 25
         if smoke:
             plan.agent_episodes, plan.snapshot_every, plan.n_eval, plan.chunk_episodes = 4, 2, 1, 2
             plan.splits = {
@@ -168,63 +160,18 @@ def make_plain_env(env_id: str) -> gym.Env:
     return gym.make(env_id)
 
 
-class SkipFarStates(gym.Wrapper):
-    """Label Fetch states whose gripper is far from the object as negative without simulating the probes.
+def make_labelled_env(plan: DataPlan) -> gym.Env:
+    """The environment whose ``info`` carries exact ``has_influence`` and ``is_contact`` labels.
 
-    Wraps a ``cai_envs.InfluenceLabelWrapper``. When ``|object − gripper| > skip_distance`` in the current observation,
-    the step goes straight to the labeller's inner env (no probes) and ``has_influence = is_contact = False``, except
-    for a random ``audit_fraction`` of such steps, which are labelled in full and compared. The audit draws from its
-    own generator, so the env's trajectory is unaffected.
-
-    :param env: An ``InfluenceLabelWrapper``.
-    :param skip_distance: Metres.
-    :param audit_fraction: Share of skipped steps labelled in full.
-    :param seed: Seed of the audit generator.
+    1D-Slide labels its own steps; Fetch goes through ``cai_envs.InfluenceLabelWrapper`` with its defaults (17
+    probe actions, tolerance 1e-4 m, the exact contact screen and early exit, which change no label).
     """
-
-    def __init__(self, env: gym.Env, skip_distance: float, audit_fraction: float, seed: int = 0) -> None:
-        super().__init__(env)
-        self.skip_distance = float(skip_distance)
-        self.audit_fraction = float(audit_fraction)
-        self._rng = np.random.default_rng(seed)
-        self._far = False
-        self.n_skipped = 0
-        self.audit_n = 0
-        self.audit_disagree = 0
-
-    def _update(self, obs: dict[str, np.ndarray]) -> None:
-        self._far = bool(np.linalg.norm(obs["observation"][6:9]) > self.skip_distance)
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        """Reset and remember whether the first state is far."""
-        obs, info = self.env.reset(**kwargs)
-        self._update(obs)
-        return obs, info
-
-    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        """Step, with the labels from the probes or, for a far state, negative without probes."""
-        if self._far and self._rng.random() >= self.audit_fraction:
-            obs, reward, terminated, truncated, info = self.env.env.step(action)  # type: ignore[attr-defined]
-            info = dict(info, has_influence=False, is_contact=False)
-            self.n_skipped += 1
-        else:
-            audited = self._far
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            if audited:
-                self.audit_n += 1
-                self.audit_disagree += int(bool(info["has_influence"]) or bool(info["is_contact"]))
-        self._update(obs)
-        return obs, reward, terminated, truncated, info
-
-
-def make_labelled_env(plan: DataPlan, audit_seed: int = 0) -> gym.Env:
-    """The environment whose ``info`` carries exact ``has_influence`` and ``is_contact`` labels."""
     env = make_plain_env(plan.env_id)
     if plan.env_id == "OneDSlide-v0":
         return env  # OneDSlideEnv labels its own steps exactly
     from cai_envs import InfluenceLabelWrapper
 
-    return SkipFarStates(InfluenceLabelWrapper(env), plan.skip_distance, plan.audit_fraction, seed=audit_seed)
+    return InfluenceLabelWrapper(env)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -517,7 +464,7 @@ def collect_split(cache: Path, plan: DataPlan, split: str, parts: tuple[str, ...
                 continue
             n = min(plan.chunk_episodes, part.n_episodes - chunk * plan.chunk_episodes)
             seed = part.seed + chunk
-            env = make_labelled_env(plan, audit_seed=seed)
+            env = make_labelled_env(plan)
             t0 = time.time()
             if part.name == "random":
                 policies, snapshot_eps = [random_policy(env.action_space, seed)], np.full(n, -1)
@@ -533,8 +480,7 @@ def collect_split(cache: Path, plan: DataPlan, split: str, parts: tuple[str, ...
                 snapshot_eps = np.array([int(paths[j].stem[2:]) for j in order])
             data = rollout(env, policies, n, seed)
             data["snapshot_episode"] = snapshot_eps
-            for key in ("n_skipped", "audit_n", "audit_disagree"):
-                data[key] = np.array(getattr(env, key, 0))
+            data["n_probe_steps"] = np.array(getattr(env, "n_probe_steps", 0))
             env.close()
             tmp = path.with_suffix(".tmp.npz")
             np.savez_compressed(tmp, **data)
@@ -542,7 +488,7 @@ def collect_split(cache: Path, plan: DataPlan, split: str, parts: tuple[str, ...
             log(
                 f"{plan.env_id} {split}/{path.stem}: {n} episodes in {time.time() - t0:.1f}s, "
                 f"positives {data['has_influence'].mean():.3f}, success {data['is_success'].mean():.2f}"
-                + (f", audit {int(data['audit_disagree'])}/{int(data['audit_n'])}" if "audit_n" in data else "")
+                + (f", {int(data['n_probe_steps'])} probe steps" if plan.env_id != "OneDSlide-v0" else "")
             )
 
 
@@ -559,11 +505,11 @@ def load_split(cache: Path, env_id: str, split: str) -> dict[str, np.ndarray]:
             for key in ("obs", "actions", "achieved_goal", "has_influence", "is_contact", "is_success", "snapshot_episode"):
                 parts.setdefault(key, []).append(z[key])
             parts.setdefault("source", []).append(np.full(n, 0 if f.name.startswith("random") else 1))
-            for key in ("n_skipped", "audit_n", "audit_disagree"):
-                parts.setdefault(key, []).append(np.atleast_1d(z[key]) if key in z else np.zeros(1, dtype=int))
-    out = {k: np.concatenate(v) for k, v in parts.items() if k not in ("n_skipped", "audit_n", "audit_disagree")}
-    for key in ("n_skipped", "audit_n", "audit_disagree"):
-        out[key] = np.array(int(np.sum(np.concatenate(parts[key]))))
+            parts.setdefault("n_probe_steps", []).append(
+                np.atleast_1d(z["n_probe_steps"]) if "n_probe_steps" in z else np.zeros(1)
+            )
+    out = {k: np.concatenate(v) for k, v in parts.items() if k != "n_probe_steps"}
+    out["n_probe_steps"] = np.array(int(np.sum(np.concatenate(parts["n_probe_steps"]))))
     return out
 
 
@@ -588,7 +534,7 @@ def data_summary(cache: Path, plan: DataPlan) -> dict[str, Any]:
                 "episodes_with_influence": float(d["has_influence"][mask].any(axis=1).mean()),
                 "success_rate": float(d["is_success"][mask].mean()),
             }
-        entry["label_shortcut"] = {k: int(d[k]) for k in ("n_skipped", "audit_n", "audit_disagree")}
+        entry["probe_steps_per_step"] = float(d["n_probe_steps"]) / d["has_influence"].size
         summary[split] = entry
     return summary
 

@@ -230,6 +230,7 @@ def train_model(
         else:
             state["bad_checks"] += 1
         state["wall_s"] = time.time() - t0
+        log(f"  {path.stem} epoch {state['epoch']}: val MSE {mse:.4g} (best {state['best_mse']:.4g}), {state['wall_s']:.0f}s")
         th.save(
             {
                 "model": model.state_dict(),
