@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_cai.evaluation import read_results
+
 SMOKE_OVERRIDES = [
     "agent.warmup_episodes=4",
     "agent.gradient_steps=2",
@@ -89,18 +91,6 @@ def launch(env_id: str, preset: str, seed: int, episodes: int, runs_dir: Path, o
         log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
         log.flush()
         return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
-
-
-def read_results(run_dir: Path) -> list[dict[str, float]]:
-    """Rows of a run's ``results.csv`` (empty when it has none yet).
-
-    :param run_dir: The run directory.
-    """
-    path = run_dir / "results.csv"
-    if not path.is_file():
-        return []
-    with path.open() as handle:
-        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
 
 
 def episodes_to_reach(rows: list[dict[str, float]], threshold: float) -> float | None:

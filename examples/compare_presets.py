@@ -11,7 +11,6 @@ Runs that already finished are reused and interrupted ones resumed, so a second 
 from __future__ import annotations
 
 import argparse
-import csv
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -23,6 +22,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+
+from sb3_cai.evaluation import read_results
 
 #: Overrides of ``--smoke``: a run of a few seconds (5 warm-up episodes, CAI rounds of 30 minibatches).
 SMOKE_OVERRIDES = [
@@ -68,18 +69,6 @@ def run_one(preset: str, env_id: str, seed: int, episodes: int, overrides: list[
             return str(run_dir)  # finished before: reuse it
         return str(training.resume(run_dir, episodes=episodes, progress_bar=False, verbose=0))
     return str(training.train(config, log_dir=log_dir, run_name=run_dir.name, verbose=0))
-
-
-def read_results(run_dir: Path) -> list[dict[str, float]]:
-    """The evaluation rows of a run (``results.csv``); empty when there are none yet.
-
-    :param run_dir: The run directory.
-    """
-    path = run_dir / "results.csv"
-    if not path.exists():
-        return []
-    with path.open() as handle:
-        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
 
 
 def plot(runs: dict[str, list[Path]], out: Path, title: str) -> None:

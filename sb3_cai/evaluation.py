@@ -22,6 +22,22 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_nor
 RESULT_FIELDS = ("episode", "timesteps", "success_rate", "mean_return", "wall_time_s")
 
 
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    """The evaluation rows of a results CSV written by :class:`EpisodeEvalCallback` (empty if there is none yet).
+
+    :param path: The ``results.csv`` file, or a run directory that holds one.
+    :return: One dict per evaluation with the keys of :data:`RESULT_FIELDS` (``episode`` an int, the rest floats).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.csv"
+    if not path.is_file():
+        return []
+    with path.open() as handle:
+        rows = list(csv.DictReader(handle))
+    return [{key: int(row[key]) if key == "episode" else float(row[key]) for key in RESULT_FIELDS} for row in rows]
+
+
 def evaluate_final_success(model: BaseAlgorithm, env: VecEnv, n_episodes: int) -> tuple[float, float]:
     """Run ``n_episodes`` deterministic episodes; return (final-step success rate, mean extrinsic return).
 
@@ -84,16 +100,9 @@ class EpisodeEvalCallback(BaseCallback):
         self.results_path = Path(results_path) if results_path is not None else None
         self.episodes_done = episodes_done
         self._next_eval = (episodes_done // eval_every + 1) * eval_every
-        self.results: list[dict[str, Any]] = self._read_existing()
+        self.results: list[dict[str, Any]] = read_results(self.results_path) if self.results_path is not None else []
         # Wall time continues across a resume: it counts from the original start.
         self._start_time = time.time() - (self.results[-1]["wall_time_s"] if self.results else 0.0)
-
-    def _read_existing(self) -> list[dict[str, Any]]:
-        if self.results_path is None or not self.results_path.exists():
-            return []
-        with self.results_path.open() as handle:
-            rows = list(csv.DictReader(handle))
-        return [{key: float(row[key]) if key != "episode" else int(row[key]) for key in RESULT_FIELDS} for row in rows]
 
     def _on_step(self) -> bool:
         self.episodes_done += int(np.sum(self.locals["dones"]))
