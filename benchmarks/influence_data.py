@@ -517,7 +517,10 @@ def data_summary(cache: Path, plan: DataPlan) -> dict[str, Any]:
     """Episodes, positive-label share, contact share and final-step success per split and source."""
     summary: dict[str, Any] = {}
     for split in plan.splits:
-        d = load_split(cache, plan.env_id, split)
+        try:
+            d = load_split(cache, plan.env_id, split)
+        except FileNotFoundError:
+            continue
         entry: dict[str, Any] = {}
         for name, mask in (
             ("all", np.ones(len(d["source"]), bool)),

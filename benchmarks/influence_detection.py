@@ -194,6 +194,9 @@ def train_model(
     state: dict[str, Any] = {"epoch": 0, "best_mse": math.inf, "best_epoch": 0, "bad_checks": 0, "checks": [], "wall_s": 0.0}
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     ckpt = path.with_suffix(".ckpt")
+    n = len(tr["obs"])
+    if ckpt.exists() and th.load(ckpt, weights_only=False)["state"].get("n_train", n) != n:
+        ckpt.unlink()  # a checkpoint of training on other data
     if ckpt.exists():
         saved = th.load(ckpt, weights_only=False)
         model.load_state_dict(saved["model"])
@@ -201,7 +204,7 @@ def train_model(
         generator.set_state(saved["generator"])
         best_state, state = saved["best_state"], saved["state"]
         log(f"  resuming {path.name} at epoch {state['epoch']}")
-    n = len(tr["obs"])
+    state["n_train"] = n
     t0 = time.time() - state["wall_s"]
     while state["epoch"] < settings.max_epochs and state["bad_checks"] < settings.patience:
         model.train()
@@ -217,7 +220,7 @@ def train_model(
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                nll_sum += float(loss)
+                nll_sum += loss.item()
                 n_batches += 1
             state["epoch"] += 1
         if not math.isfinite(nll_sum):
@@ -246,10 +249,30 @@ def train_model(
     model.save(path)
     history = {k: state[k] for k in ("best_epoch", "best_mse", "checks", "wall_s")}
     history["epochs"] = state["epoch"]
+    history["stopped"] = "early" if state["bad_checks"] >= settings.patience else "max_epochs"
+    history["n_train"], history["n_val"] = n, len(va["obs"])
     path.with_suffix(".json").write_text(json.dumps(history))
-    ckpt.unlink(missing_ok=True)
+    # The checkpoint stays: a later run with a larger --max-epochs continues a model that hit the cap.
     assert isinstance(CAIModel.load(path), CAIModel)
     return history
+
+
+def needs_training(path: Path, settings: ModelSettings, n_train: int, n_val: int) -> bool:
+    """Whether the model at ``path`` must be (re)trained: it is missing, was trained on different data (the dataset
+    grew since; then model and checkpoint are deleted), or stopped at a smaller epoch cap than now and can continue."""
+    if not path.exists():
+        return True
+    history = json.loads(path.with_suffix(".json").read_text())
+    if history.get("n_train", n_train) != n_train or history.get("n_val", n_val) != n_val:
+        log(
+            f"  {path.name} was trained on {history['n_train']}/{history['n_val']} train/val transitions, "
+            f"now there are {n_train}/{n_val}: retraining"
+        )
+        for stale in (path, path.with_suffix(".ckpt"), path.with_suffix(".json")):
+            stale.unlink(missing_ok=True)
+        return True
+    capped = history.get("stopped", "max_epochs") == "max_epochs" and history["epochs"] < settings.max_epochs
+    return capped and path.with_suffix(".ckpt").exists()
 
 
 def model_jobs(args: argparse.Namespace) -> list[tuple[float, int]]:
@@ -278,8 +301,11 @@ def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: Model
     obs_std = train_raw["obs"].reshape(-1, train_raw["obs"].shape[-1]).std(axis=0)
     for noise, seed in my_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
-        if path.exists():
+        if not needs_training(
+            path, settings, len(train_raw["actions"]) * plan.episode_length, len(val_raw["actions"]) * plan.episode_length
+        ):
             continue
+        path.with_name(path.stem + "_scores.npz").unlink(missing_ok=True)  # scores of an older state of this model
         path.parent.mkdir(parents=True, exist_ok=True)
         std = obs_std * noise if noise > 0 else None
         train = transitions(train_raw, plan.goal_obs_index, std, seed=1_000 + seed)
@@ -305,6 +331,11 @@ def metrics(labels: np.ndarray, scores: np.ndarray) -> dict[str, float]:
     return {"roc_auc": float(roc_auc_score(labels, scores)), "ap": float(average_precision_score(labels, scores))}
 
 
+def _n_scored(score_file: Path) -> int:
+    with np.load(score_file) as z:
+        return len(z["entropy"])
+
+
 def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     """Score the clean test split with every model (cached as ``<model>_scores.npz``) and write ``metrics.json``."""
     from gymnasium import spaces
@@ -319,7 +350,7 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     for noise, seed in my_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
         score_file = path.with_name(path.stem + "_scores.npz")
-        if score_file.exists() or not path.exists():
+        if (score_file.exists() and _n_scored(score_file) == len(test["label"])) or not path.exists():
             continue
         model = CAIModel.load(path)
         t0 = time.time()
@@ -334,8 +365,8 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     for noise, seed in model_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
         score_file = path.with_name(path.stem + "_scores.npz")
-        if not score_file.exists():
-            log(f"{plan.env_id}: {score_file.name} not there yet; left out of metrics.json")
+        if not score_file.exists() or _n_scored(score_file) != len(test["label"]):
+            log(f"{plan.env_id}: {score_file.name} not there yet (or of another test set); left out of metrics.json")
             continue
         with np.load(score_file) as z:
             scores = {k: z[k] for k in z.files}
@@ -478,6 +509,7 @@ def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, An
     out = args.out_env
     rows = json.loads((out / "metrics.json").read_text())
     summary: dict[str, Any] = {"env": plan.env_id, "headline_k": HEADLINE_K, "tables": {}}
+    summary["data"] = idata.data_summary(args.cache, plan)  # the data the models and metrics are based on
 
     def select(**kw: Any) -> list[dict[str, Any]]:
         return [r for r in rows if all(r[k] == v for k, v in kw.items())]
