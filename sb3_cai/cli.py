@@ -20,7 +20,7 @@ from sb3_cai.presets import PRESETS, make_config
 #: 10 minutes (see README).
 DEFAULT_PRESET = "cai-prio"
 DEFAULT_ENV = "OneDSlide-v0"
-DEFAULT_EPISODES = 1_500
+DEFAULT_EPISODES = 1_000
 
 
 def build_parser() -> argparse.ArgumentParser:
