@@ -5,7 +5,7 @@ import sys
 
 sys.path.insert(0, os.path.abspath(".."))
 
-from sb3_cai.version import __version__  # noqa: E402
+from sb3_cai.version import __version__
 
 project = "sb3-cai"
 author = "sb3-cai developers"
