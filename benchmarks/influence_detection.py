@@ -483,6 +483,7 @@ def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> Non
     axes[0].set(
         xscale="log", xticks=K_VALUES, xticklabels=[str(k) for k in K_VALUES], xlabel="K (sampled actions)", title="CAI vs K"
     )
+    axes[0].minorticks_off()
     axes[0].legend(fontsize=7)
     for method, colour in colours.items():
         for metric, ls in (("roc_auc", "-"), ("ap", "--")):
@@ -613,7 +614,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", default=Path("results/cache/influence"), type=Path)
     parser.add_argument("--stages", default="data,models,eval,report")
     parser.add_argument("--seeds", type=int, default=None, help="model seeds (default 5 on 1D-Slide, 3 on Fetch)")
-    parser.add_argument("--noise-seeds", type=int, default=None, help="seeds per noise level (default: as --seeds)")
+    parser.add_argument(
+        "--noise-seeds", type=int, default=None, help="seeds per noise level (default: as --seeds; 0: no noise models)"
+    )
     parser.add_argument("--max-epochs", type=int, default=None, help="override the epoch cap of Table S1 training")
     parser.add_argument("--shard", default="0/1", help="I/N: train and score only every N-th model from the I-th")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds; writes under <out>/smoke")
@@ -623,7 +626,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out, args.cache = args.out / "smoke", args.cache / "smoke"
     fetch = args.env.startswith("Fetch")
     args.seeds = args.seeds or (2 if args.smoke else 3 if fetch else 5)
-    args.noise_seeds = args.noise_seeds or args.seeds
+    args.noise_seeds = args.seeds if args.noise_seeds is None else args.noise_seeds
     plan = idata.make_plan(args.env, smoke=args.smoke)
     settings = model_settings(args.env, smoke=args.smoke)
     if args.max_epochs:
