@@ -211,8 +211,9 @@ class AgentPolicy:
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
-def random_policy(action_space: gym.spaces.Box, seed: int) -> Policy:
-    """Uniform actions from a private generator."""
+def random_policy(action_space: gym.spaces.Space, seed: int) -> Policy:
+    """Uniform actions from a private generator (``action_space`` must be a bounded ``Box``)."""
+    assert isinstance(action_space, gym.spaces.Box)
     rng = np.random.default_rng(seed)
 
     def act(_obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -239,7 +240,7 @@ def rollout(env: gym.Env, policies: list[Policy], n_episodes: int, seed: int, la
         ep: dict[str, list[Any]] = {k: [] for k in keys}
         ep["obs"].append(obs["observation"])
         ep["achieved_goal"].append(obs["achieved_goal"])
-        done, info = False, {}
+        done, info = False, dict[str, Any]()
         while not done:
             action = policy(obs)
             obs, _, terminated, truncated, info = env.step(action)
@@ -297,7 +298,7 @@ def _new_or_resumed_agent(plan: DataPlan, seed: int, latest: Path, venv: Any) ->
         venv = VecNormalize.load(str(latest / "vecnormalize.pkl"), venv)
         model = DDPG.load(latest / "model.zip", env=venv, device="cpu")
         model.load_replay_buffer(latest / "replay_buffer.pkl")
-        model._last_obs = None  # type: ignore[assignment]  # start a fresh episode on the fresh env
+        model._last_obs = None  # start a fresh episode on the fresh env
         log(f"{env_id} agent s{seed}: resuming at episode {model.num_timesteps // T}")
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=5.0)
@@ -483,7 +484,7 @@ def collect_split(cache: Path, plan: DataPlan, split: str, parts: tuple[str, ...
             data["n_probe_steps"] = np.array(getattr(env, "n_probe_steps", 0))
             env.close()
             tmp = path.with_suffix(".tmp.npz")
-            np.savez_compressed(tmp, **data)
+            np.savez_compressed(tmp, **data)  # type: ignore[arg-type]  # numpy's stub confuses **kwds with allow_pickle
             os.replace(tmp, path)
             log(
                 f"{plan.env_id} {split}/{path.stem}: {n} episodes in {time.time() - t0:.1f}s, "

@@ -358,7 +358,7 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
         for k in K_VALUES if noise == 0 else (HEADLINE_K,):
             scores[f"cai_k{k}"] = CAIScorer(model, action_space, n_actions=k, seed=seed)(test["obs"])
         scores["entropy"] = CAIScorer(model, action_space, n_actions=HEADLINE_K, seed=seed).entropy(test["obs"])
-        np.savez_compressed(score_file, **scores)
+        np.savez_compressed(score_file, **scores)  # type: ignore[arg-type]  # numpy's stub: **kwds vs allow_pickle
         log(f"{plan.env_id}: scored {path.name} in {time.time() - t0:.0f}s")
     # Metrics of every model scored so far (by any shard or sitting).
     results: list[dict[str, Any]] = []
