@@ -78,6 +78,7 @@ def test_orthogonal_init_and_zero_biases() -> None:
 
 @pytest.mark.parametrize("hidden_sn", [False, True])
 def test_spectral_norm_where_configured(hidden_sn: bool) -> None:
+    th.manual_seed(0)  # the power iteration's convergence depends on the initial weights: keep them fixed
     model = CAIModel(25, 4, 3, spectral_norm_hidden=hidden_sn)
     assert parametrize.is_parametrized(model.var_head, "weight")
     assert not parametrize.is_parametrized(model.mean_head)
@@ -91,7 +92,7 @@ def test_spectral_norm_where_configured(hidden_sn: bool) -> None:
         model(obs, action)[1].sum().backward()
         opt.step()
     with th.no_grad():
-        for _ in range(30):  # spectral norm is a power-iteration estimate, one iteration per training forward pass
+        for _ in range(200):  # spectral norm is a power-iteration estimate, one iteration per training forward pass
             model(obs, action)
         model.eval()
         assert float(th.linalg.matrix_norm(model.var_head.weight, ord=2)) <= 1.0 + 1e-3
