@@ -5,7 +5,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium import spaces
+from helpers import FloatBits
 from stable_baselines3 import SAC
 from stable_baselines3.common.envs import BitFlippingEnv
 from stable_baselines3.common.monitor import Monitor
@@ -19,19 +19,6 @@ LAMBDA, MAX_SCORE, REWARD_MAX = 0.2, 2.0, 0.0
 
 def bitflip() -> BitFlippingEnv:
     return BitFlippingEnv(n_bits=N_BITS, continuous=True, max_steps=5)
-
-
-class FloatBits(gym.ObservationWrapper):
-    """BitFlippingEnv with float Box observations, which VecNormalize requires (it defines no compute_reward)."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.observation_space = spaces.Dict(
-            {key: spaces.Box(0.0, 1.0, shape=space.shape, dtype=np.float32) for key, space in env.observation_space.items()}
-        )
-
-    def observation(self, observation: dict) -> dict:
-        return {key: np.asarray(value, dtype=np.float32) for key, value in observation.items()}
 
 
 def score_of(obs: np.ndarray) -> np.ndarray:

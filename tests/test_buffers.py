@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import FloatBits
 from scipy import stats
 from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.envs import BitFlippingEnv
@@ -524,19 +525,6 @@ def test_pickle_keeps_scores_and_drops_score_fn(score_fn: Callable) -> None:
     Filler(upstream, lambda k: 3 + k % 4).step(300)
     extra = loaded._transition_scores.nbytes + loaded._episode_score_at_start.nbytes + loaded._episode_id_at_start.nbytes
     assert len(data) < len(pickle.dumps(upstream)) + extra + 4096
-
-
-class FloatBits(gym.ObservationWrapper):
-    """BitFlippingEnv with float Box observations, which VecNormalize requires (it defines no compute_reward)."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.observation_space = spaces.Dict(
-            {key: spaces.Box(0.0, 1.0, shape=space.shape, dtype=np.float32) for key, space in env.observation_space.items()}
-        )
-
-    def observation(self, observation: dict) -> dict:
-        return {key: np.asarray(value, dtype=np.float32) for key, value in observation.items()}
 
 
 def make_bitflip_env(n_envs: int = 1, bonus: bool = True, vec_cls: type = DummyVecEnv, float_obs: bool = False) -> Any:

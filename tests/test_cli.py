@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
+from helpers import TINY_RUN_OVERRIDES
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -34,23 +35,7 @@ from sb3_cai.wrappers import CAIBonusWrapper
 REPO = Path(__file__).resolve().parents[1]
 ENV = "OneDSlide-v0"
 
-#: Overrides that make a run take seconds: CAI rounds at episodes 10, 15, 20, ... of 30 minibatches each.
-TINY = [
-    "agent.warmup_episodes=5",
-    "agent.gradient_steps=2",
-    "agent.batch_size=64",
-    "agent.net_arch=[32, 32]",
-    "cai.hidden_sizes=[32, 32]",
-    "cai.schedule=[[0, 30, 0.0]]",
-    "cai.first_round=10",
-    "cai.train_every=5",
-    "cai.n_actions=8",
-    "cai.n_candidates=8",
-    "cai.model_batch_size=128",
-    "eval.every_episodes=10",
-    "eval.n_episodes=2",
-    "checkpoint.every_episodes=10",
-]
+TINY = TINY_RUN_OVERRIDES
 
 
 def tiny_args(*extra: str) -> list[str]:

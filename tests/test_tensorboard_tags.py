@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import TINY_RUN_OVERRIDES
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_cai import cli
@@ -18,23 +19,8 @@ from sb3_cai import cli
 REPO = Path(__file__).resolve().parents[1]
 ENV = "OneDSlide-v0"
 
-#: CAI rounds at episodes 10, 15 and 20 of 30 minibatches each; evaluation at 10 and 20.
-TINY = [
-    "agent.warmup_episodes=5",
-    "agent.gradient_steps=2",
-    "agent.batch_size=64",
-    "agent.net_arch=[32, 32]",
-    "cai.hidden_sizes=[32, 32]",
-    "cai.schedule=[[0, 30, 0.0]]",
-    "cai.first_round=10",
-    "cai.train_every=5",
-    "cai.n_actions=8",
-    "cai.n_candidates=8",
-    "cai.model_batch_size=128",
-    "eval.every_episodes=10",
-    "eval.n_episodes=3",
-    "checkpoint.every_episodes=10",
-]
+#: CAI rounds at episodes 10, 15 and 20; evaluation (3 episodes) at 10 and 20.
+TINY = [*TINY_RUN_OVERRIDES, "eval.n_episodes=3"]
 
 SB3_TAGS = {
     "rollout/ep_rew_mean",

@@ -1,0 +1,37 @@
+"""Pieces shared by several test modules (importable because pytest puts this folder on ``sys.path``)."""
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+#: ``--set`` overrides that make a 1D-Slide run take seconds: CAI rounds at episodes 10, 15, 20, ... of 30 minibatches
+#: each; evaluation and checkpoints every 10 episodes.
+TINY_RUN_OVERRIDES = [
+    "agent.warmup_episodes=5",
+    "agent.gradient_steps=2",
+    "agent.batch_size=64",
+    "agent.net_arch=[32, 32]",
+    "cai.hidden_sizes=[32, 32]",
+    "cai.schedule=[[0, 30, 0.0]]",
+    "cai.first_round=10",
+    "cai.train_every=5",
+    "cai.n_actions=8",
+    "cai.n_candidates=8",
+    "cai.model_batch_size=128",
+    "eval.every_episodes=10",
+    "eval.n_episodes=2",
+    "checkpoint.every_episodes=10",
+]
+
+
+class FloatBits(gym.ObservationWrapper):
+    """BitFlippingEnv with float Box observations, which VecNormalize requires (it defines no compute_reward)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.observation_space = spaces.Dict(
+            {key: spaces.Box(0.0, 1.0, shape=space.shape, dtype=np.float32) for key, space in env.observation_space.items()}
+        )
+
+    def observation(self, observation: dict) -> dict:
+        return {key: np.asarray(value, dtype=np.float32) for key, value in observation.items()}
