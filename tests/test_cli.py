@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import gymnasium_robotics  # noqa: F401  (imported here: its one-time import notice on stderr must not land in a captured error)
 import numpy as np
 import pytest
 import torch as th
