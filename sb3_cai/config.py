@@ -9,6 +9,7 @@ wrong type is an error that names the key, never a silently ignored setting.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,20 @@ def deep_update(base: Config, updates: Mapping[str, Any], *, strict: bool = True
     return result
 
 
+def _coerce_float(path: str, value: Any) -> float:
+    """A finite float from a number or from a numeric string (YAML 1.1, i.e. PyYAML, reads ``3e-4`` as a string)."""
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ConfigError(f"Configuration key {path!r} expects a number; got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"Configuration key {path!r} expects a number; got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(f"Configuration key {path!r} expects a finite number; got {value!r}")
+    return float(value)
+
+
 def coerce_value(path: str, default: Any, value: Any) -> Any:
     """Check ``value`` against the type of ``default`` (ints are accepted for floats; ``None`` defaults accept anything;
     ``null`` is refused unless the default is ``None`` or the key is in :data:`NULLABLE_KEYS`).
@@ -76,9 +91,7 @@ def coerce_value(path: str, default: Any, value: Any) -> Any:
             raise ConfigError(f"Configuration key {path!r} expects true/false; got {value!r}")
         return value
     if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"Configuration key {path!r} expects a number; got {value!r}")
-        return float(value)
+        return _coerce_float(path, value)
     if isinstance(default, int):
         if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
             raise ConfigError(f"Configuration key {path!r} expects an integer; got {value!r}")

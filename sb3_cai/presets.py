@@ -80,6 +80,10 @@ BASE_CONFIG: Config = {
         "target_scale": 1.0,
         "hidden_sizes": [256, 256, 256, 256],
         "activation": "tanh",
+        "input_norm": True,
+        "spectral_norm_hidden": False,
+        "min_var": 1e-8,
+        "max_var": 200.0,
         "model_lr": 8e-4,
         "model_batch_size": 500,
         "train_every": 100,
@@ -116,10 +120,22 @@ PRESETS: dict[str, Config] = {
 #: Environment-specific settings (spec §3 and §4); keys are env ids without the ``module:`` prefix.
 ENV_SETTINGS: dict[str, Config] = {
     # The paper has no RL runs on 1D-Slide: its schedule is scaled down to the env's size (30-step episodes, a 4-dim
-    # state), so that the model costs about as much as the agent.
+    # state), so that the model costs about as much as the agent, and the model is the paper's 1D-Slide network
+    # (Table S1: 4 x 128 ReLU, spectral norm, no input normalisation, variance in [1e-6, 5]). The Fetch network
+    # (4 x 256 Tanh, input BatchNorm) detects 1D-Slide influence far worse from a few hundred episodes (ROC-AUC 0.74-0.97,
+    # AP 0.10-0.35 against 0.99 / 0.65-0.90, docs/results_sample_efficiency.md), which made prioritization hurt.
     "OneDSlide-v0": {
         "episodes": 3_000,
-        "cai": {"target_scale": 1.0, "schedule": [[0, 3_000, 0.0], [200, 500, 0.0], [1_200, 500, 0.25]]},
+        "cai": {
+            "target_scale": 1.0,
+            "schedule": [[0, 3_000, 0.0], [200, 500, 0.0], [1_200, 500, 0.25]],
+            "hidden_sizes": [128, 128, 128, 128],
+            "activation": "relu",
+            "input_norm": False,
+            "spectral_norm_hidden": True,
+            "min_var": 1e-6,
+            "max_var": 5.0,
+        },
     },
     "FetchPush-v4": {"cai": {"target_scale": 50.0}},
     "FetchPickAndPlace-v4": {"cai": {"target_scale": 50.0}},
@@ -161,7 +177,14 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
             "batch_size": cai["model_batch_size"],
             "recent_episodes": cai["recent_episodes"],
         },
-        "model_kwargs": {"hidden_sizes": list(cai["hidden_sizes"]), "activation": cai["activation"]},
+        "model_kwargs": {
+            "hidden_sizes": list(cai["hidden_sizes"]),
+            "activation": cai["activation"],
+            "input_norm": cai["input_norm"],
+            "spectral_norm_hidden": cai["spectral_norm_hidden"],
+            "min_var": cai["min_var"],
+            "max_var": cai["max_var"],
+        },
         "target_scale": cai["target_scale"],
         "n_actions": cai["n_actions"],
         "learning_rate": cai["model_lr"],
@@ -254,6 +277,8 @@ def validate_config(config: Config) -> None:
         ("cai.n_candidates", config["cai"]["n_candidates"] >= 2),
         ("cai.n_actions", config["cai"]["n_actions"] >= 2),
         ("cai.target_scale", config["cai"]["target_scale"] > 0),
+        ("cai.min_var", config["cai"]["min_var"] > 0),
+        ("cai.max_var", config["cai"]["max_var"] > config["cai"]["min_var"]),
         ("cai.model_lr", config["cai"]["model_lr"] > 0),
         ("cai.model_batch_size", config["cai"]["model_batch_size"] >= 1),
         ("cai.train_every", config["cai"]["train_every"] >= 1),
@@ -285,6 +310,9 @@ def validate_config(config: Config) -> None:
     newest = config["cai"]["rescore_newest_only"]
     if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
         raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
+    for key in ("input_norm", "spectral_norm_hidden"):
+        if not isinstance(config["cai"][key], bool):
+            raise ConfigError(f"Configuration value cai.{key}={config['cai'][key]!r} must be true or false")
     activations = ("elu", "gelu", "leaky_relu", "relu", "silu", "tanh")  # sb3_cai.influence.model.ACTIVATIONS
     if config["cai"]["activation"].lower() not in activations:
         raise ConfigError(f"Configuration value cai.activation={config['cai']['activation']!r}: choose one of {activations}")

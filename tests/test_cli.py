@@ -25,12 +25,15 @@ from helpers import TINY_RUN_OVERRIDES
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torch import nn
+from torch.nn.utils import parametrize
 
 from sb3_cai import cli, training
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
 from sb3_cai.config import parse_overrides
-from sb3_cai.presets import PRESETS, make_config
+from sb3_cai.influence import CAIModel
+from sb3_cai.presets import PRESETS, make_config, training_callback_kwargs
 from sb3_cai.wrappers import CAIBonusWrapper
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,6 +96,37 @@ def test_config_overrides_files_and_flags(tmp_path: Path, capsys: pytest.Capture
     config = yaml.safe_load(out)
     assert config == expected
     assert config["cai"]["target_scale"] == 50.0  # the env's setting survives the overrides
+
+
+@pytest.mark.parametrize(
+    ("env_id", "hidden", "activation", "input_norm", "sn_hidden", "var_range"),
+    [
+        ("OneDSlide-v0", [128] * 4, nn.ReLU, False, True, (1e-6, 5.0)),  # Table S1's 1D-Slide network
+        ("FetchPush-v4", [256] * 4, nn.Tanh, True, False, (1e-8, 200.0)),  # the RL network of the paper
+        ("FetchRotTable-v0", [386] * 4, nn.Tanh, True, False, (1e-8, 200.0)),
+    ],
+)
+def test_env_model_architecture_reaches_the_model(
+    env_id: str, hidden: list[int], activation: type, input_norm: bool, sn_hidden: bool, var_range: tuple[float, float]
+) -> None:
+    """The env's forward-model settings travel from the configuration to the CAIModel the callback builds."""
+    kwargs = training_callback_kwargs(make_config("cai-prio", env_id))["model_kwargs"]
+    model = CAIModel(4, 2, 3, **kwargs)
+    linears = [m for m in model.modules() if isinstance(m, nn.Linear)]
+    assert [layer.out_features for layer in linears[: len(hidden)]] == hidden
+    assert sum(isinstance(m, activation) for m in model.modules()) == len(hidden)
+    assert (model.input_norm is not None) is input_norm
+    assert [parametrize.is_parametrized(layer) for layer in linears[: len(hidden)]] == [sn_hidden] * len(hidden)
+    assert (model.min_var, model.max_var) == var_range
+
+
+def test_exponent_notation_in_set_is_a_number(capsys: pytest.CaptureFixture[str]) -> None:
+    """PyYAML reads ``3e-4`` (no dot) as a string; ``--set`` must still take it as the number the help shows."""
+    code, out, err = run_cli(["config", "--set", "agent.learning_rate=3e-4", "--set", "cai.min_var=1e-6"], capsys)
+    assert code == 0, err
+    config = yaml.safe_load(out)
+    assert config["agent"]["learning_rate"] == 3e-4
+    assert config["cai"]["min_var"] == 1e-6
 
 
 def test_config_without_arguments_is_the_short_default_run(capsys: pytest.CaptureFixture[str]) -> None:
@@ -189,6 +223,10 @@ def _has_wrapper(env: Any, wrapper: type) -> bool:
         (["--set", "agent.no_such_key=1"], "agent.no_such_key"),
         (["--set", "nosection.key=1"], "nosection"),
         (["--set", "agent.learning_rate=fast"], "'agent.learning_rate' expects a number"),
+        (["--set", "agent.learning_rate=nan"], "'agent.learning_rate' expects a finite number"),
+        (["--set", "cai.min_var=0"], "cai.min_var=0.0 is out of range"),
+        (["--set", "cai.max_var=1e-9"], "cai.max_var=1e-09 is out of range"),
+        (["--set", "cai.input_norm=3"], "'cai.input_norm' expects true/false"),
         (["--set", "agent.gradient_steps=2.5"], "'agent.gradient_steps' expects an integer"),
         (["--set", "cai.bonus=3"], "'cai.bonus' expects true/false"),
         (["--set", "agent.learning_rate=null"], "'agent.learning_rate'"),
