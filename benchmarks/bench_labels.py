@@ -1,13 +1,16 @@
 """Cost of exact influence labels: median ms per labelled step vs an unlabelled step, on one core.
 
+Three copies of each env step in the same loop with the same actions: plain, labelled (the defaults), and labelled
+without the probe cut-off (``probe_cutoff=False``, the labels are the same), so that the columns are measured under the
+same machine load. The target is 10 ms per labelled step on one core.
+
 Usage::
 
     python benchmarks/bench_labels.py            # 20 random-policy episodes per env
     python benchmarks/bench_labels.py --smoke    # a few steps per env, for CI
     python benchmarks/bench_labels.py --policy approach   # scripted approaches (many near/positive states)
 
-Both envs of a pair (plain and labelled) are stepped in the same loop with the same actions, so the two columns are
-measured under the same machine load. Pin to one core with ``taskset -c 0`` for clean numbers.
+Pin to one core with ``taskset -c 0`` for clean numbers.
 """
 
 import argparse
@@ -47,11 +50,13 @@ def bench(env_id: str, n_episodes: int, n_steps: int, policy: str) -> dict[str, 
     :param policy: ``"random"`` (uniform actions) or ``"approach"`` (noisy scripted approach to the object).
     """
     plain, labelled = gym.make(env_id), InfluenceLabelWrapper(gym.make(env_id))
+    uncut = InfluenceLabelWrapper(gym.make(env_id), probe_cutoff=False)
     rng = np.random.default_rng(0)
-    t_plain, t_label, c_plain, c_label, positives, screened = [], [], [], [], 0, 0
+    t_plain, t_label, c_plain, c_label, c_uncut, positives, screened = [], [], [], [], [], 0, 0
     for episode in range(n_episodes):
         obs, _ = plain.reset(seed=episode)
         labelled.reset(seed=episode)
+        uncut.reset(seed=episode)
         for _ in range(n_steps):
             action = _action(policy, obs, rng)
             c0, t0 = time.thread_time(), time.perf_counter()
@@ -59,13 +64,19 @@ def bench(env_id: str, n_episodes: int, n_steps: int, policy: str) -> dict[str, 
             c1, t1 = time.thread_time(), time.perf_counter()
             *_, info = labelled.step(action)
             c2, t2 = time.thread_time(), time.perf_counter()
+            *_, info_uncut = uncut.step(action)
+            c3 = time.thread_time()
+            if info_uncut["has_influence"] != info["has_influence"]:
+                raise AssertionError(f"{env_id}: the probe cut-off changed a label (episode {episode})")
             t_plain.append(t1 - t0)
             t_label.append(t2 - t1)
             c_plain.append(c1 - c0)
             c_label.append(c2 - c1)
+            c_uncut.append(c3 - c2)
             positives += info["has_influence"]
             screened += labelled.last_probe_positions is None
     n = len(t_plain)
+    n_substeps = int(labelled.unwrapped.n_substeps)  # type: ignore[attr-defined]
     return {
         "steps": n,
         "plain_ms": 1e3 * float(np.median(t_plain)),
@@ -74,7 +85,10 @@ def bench(env_id: str, n_episodes: int, n_steps: int, policy: str) -> dict[str, 
         "plain_cpu_ms": 1e3 * float(np.median(c_plain)),
         "label_cpu_ms": 1e3 * float(np.median(c_label)),
         "label_cpu_mean_ms": 1e3 * float(np.mean(c_label)),
+        "uncut_cpu_mean_ms": 1e3 * float(np.mean(c_uncut)),
         "probes_per_step": labelled.n_probe_steps / n,
+        "probe_substeps_per_step": labelled.n_probe_substeps / n / n_substeps,
+        "uncut_substeps_per_step": uncut.n_probe_substeps / n / n_substeps,
         "positive_rate": positives / n,
         "screened": screened / n,
     }
@@ -90,17 +104,21 @@ def main() -> None:
     print(f"policy={args.policy}, {n_episodes} episode(s) x {n_steps} steps per env, pid {os.getpid()}")
     print(
         f"{'env':26s} {'steps':>5s} | {'wall: plain':>11s} {'ms per labelled step':>20s} {'mean':>6s} |"
-        f" {'cpu: plain':>10s} {'labelled':>8s} {'mean':>6s} | {'probes/step':>11s} {'positives':>9s} {'screened':>8s}"
+        f" {'cpu: plain':>10s} {'labelled':>8s} {'mean':>6s} {'no cut-off mean':>15s} |"
+        f" {'probe steps':>11s} {'no cut-off':>10s} {'positives':>9s} {'screened':>8s}"
     )
     for env_id in ENV_IDS:
         r = bench(env_id, n_episodes, n_steps, args.policy)
         print(
             f"{env_id:26s} {r['steps']:5d} | {r['plain_ms']:11.2f} {r['label_ms']:20.2f} {r['label_mean_ms']:6.2f} |"
-            f" {r['plain_cpu_ms']:10.2f} {r['label_cpu_ms']:8.2f} {r['label_cpu_mean_ms']:6.2f} |"
-            f" {r['probes_per_step']:11.2f} {r['positive_rate']:9.2%} {r['screened']:8.1%}"
+            f" {r['plain_cpu_ms']:10.2f} {r['label_cpu_ms']:8.2f} {r['label_cpu_mean_ms']:6.2f}"
+            f" {r['uncut_cpu_mean_ms']:15.2f} |"
+            f" {r['probe_substeps_per_step']:11.2f} {r['uncut_substeps_per_step']:10.2f} {r['positive_rate']:9.2%}"
+            f" {r['screened']:8.1%}"
         )
     print("ms = milliseconds per env step, medians unless 'mean'; wall = perf_counter, cpu = this thread's CPU time")
-    print("labelled step = contact screen + probes (early exit) + the real step with per-substep contact checks")
+    print("labelled step = contact screen + probes (early exit, cut-off) + the real step with per-substep contact checks")
+    print("probe steps = simulated probe substeps per labelled step / substeps per step; target: <= 10 ms per labelled step")
 
 
 if __name__ == "__main__":

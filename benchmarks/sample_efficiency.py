@@ -14,6 +14,10 @@ Example (two cores, three seeds each of two presets, 3,000 episodes)::
     python benchmarks/sample_efficiency.py --env FetchPush-v4 --presets her cai-prio --seeds 0 1 2 --episodes 3000 \
         --out results/sample_efficiency --workers 2
 
+A variant of a preset is an arm of its own, with a name, a preset and overrides, e.g.
+``--arm cai-prio-a0.5 cai-prio cai.alpha=0.5`` (run directories ``<ENV>_cai-prio-a0.5_s<SEED>``); arms are compared
+with the first preset like presets are.
+
 ``--smoke`` runs a tiny version in about a minute (used by the test suite).
 """
 
@@ -58,18 +62,37 @@ def run_name(env_id: str, preset: str, seed: int) -> str:
     return f"{env_id.split(':', 1)[-1]}_{preset}_s{seed}"
 
 
-def launch(env_id: str, preset: str, seed: int, episodes: int, runs_dir: Path, overrides: list[str], threads: int) -> int:
+def parse_arm(values: list[str]) -> tuple[str, str, list[str]]:
+    """``[NAME, PRESET, KEY=VALUE, ...]`` from ``--arm`` into ``(name, preset, overrides)``.
+
+    :param values: The words after ``--arm``.
+    """
+    if len(values) < 2 or any("=" not in item for item in values[2:]) or "=" in values[0] or "/" in values[0]:
+        raise SystemExit(f"--arm takes NAME PRESET [KEY=VALUE ...] with a plain NAME; got {' '.join(values)!r}")
+    return values[0], values[1], list(values[2:])
+
+
+def launch(
+    env_id: str,
+    arm: tuple[str, str, list[str]],
+    seed: int,
+    episodes: int,
+    runs_dir: Path,
+    overrides: list[str],
+    threads: int,
+) -> int:
     """Train (or resume) one run in a subprocess; returns its exit code. Output goes to ``<run>.log``.
 
     :param env_id: Gymnasium id.
-    :param preset: Preset name.
+    :param arm: ``(name, preset, overrides of this arm)``; a plain preset is ``(preset, preset, [])``.
     :param seed: Seed.
     :param episodes: Total budget in episodes.
     :param runs_dir: Parent folder of the run directories.
-    :param overrides: ``KEY=VALUE`` overrides for a new run.
+    :param overrides: ``KEY=VALUE`` overrides for every new run (the arm's own come after them).
     :param threads: torch threads of the run.
     """
-    name = run_name(env_id, preset, seed)
+    arm_name, preset, arm_overrides = arm
+    name = run_name(env_id, arm_name, seed)
     run_dir = runs_dir / name
     command = [sys.executable, "-m", "sb3_cai", "train", "--no-progress-bar"]
     if (run_dir / "checkpoint" / "state.json").is_file():
@@ -83,7 +106,7 @@ def launch(env_id: str, preset: str, seed: int, episodes: int, runs_dir: Path, o
                 path.unlink() if path.is_file() else path.rmdir()
         command += ["--preset", preset, "--env", env_id, "--seed", str(seed), "--episodes", str(episodes)]
         command += ["--log-dir", str(runs_dir), "--run-name", name, "--set", f"torch_threads={threads}"]
-        for item in overrides:
+        for item in [*overrides, *arm_overrides]:
             command += ["--set", item]
     runs_dir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -255,6 +278,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (one per core)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every new run")
+    parser.add_argument(
+        "--arm",
+        nargs="+",
+        action="append",
+        default=[],
+        metavar="NAME PRESET KEY=VALUE",
+        help="a named variant of a preset, e.g. --arm cai-prio-a0.5 cai-prio cai.alpha=0.5",
+    )
     parser.add_argument("--summarize-only", action="store_true", help="only collect the existing runs")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, about a minute")
     args = parser.parse_args(argv)
@@ -266,7 +297,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     runs_dir = out / "runs"
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(preset, seed) for seed in args.seeds for preset in args.presets]
+    arms = [(preset, preset, []) for preset in args.presets] + [parse_arm(values) for values in args.arm]
+    names = [arm[0] for arm in arms]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"arm names must be unique, got {names}")
+    jobs = [(arm, seed) for seed in args.seeds for arm in arms]
     if not args.summarize_only:
         start = time.time()
         with ThreadPoolExecutor(max_workers=args.workers) as pool:
@@ -276,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(jobs)} runs, exit codes {codes}, {time.time() - start:.0f} s")
         if any(codes):
             print(f"some runs failed: see the logs in {runs_dir}", file=sys.stderr)
-    summary = summarize(args.env, args.presets, args.seeds, runs_dir, out)
+    summary = summarize(args.env, names, args.seeds, runs_dir, out)
     print(summary_markdown(summary))
     return 0
 

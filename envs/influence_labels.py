@@ -27,6 +27,8 @@ import numpy as np
 __all__ = [
     "DEFAULT_SCREEN_DISTANCE",
     "DEFAULT_TOLERANCE",
+    "PROBE_CUTOFF_SUBSTEPS",
+    "REMAINING_TRAVEL",
     "EnvSnapshot",
     "InfluenceLabelWrapper",
     "counterfactual_object_positions",
@@ -48,6 +50,17 @@ DEFAULT_TOLERANCE = 1e-4
 #: bang-bang reversal steps of FetchPickAndPlace (docs/environments_fetch.md); 0.12 m leaves 29 % headroom, which
 #: also covers the one-substep staleness of ``geom_xpos`` after ``mj_step``.
 DEFAULT_SCREEN_DISTANCE = 0.12
+#: Reach margins (m) of the probe cut-off: ``REMAINING_TRAVEL[s]`` bounds how far any point of a collidable robot geom can
+#: still move, within the same env step, from its placement after ``s`` substeps (``geom_xpos`` after ``s`` calls of
+#: ``mj_step``) to the placements the later collision passes of that step use. Measured worst case over random, corner
+#: and reversal steps and the probes of visited states of FetchPickAndPlace, FetchPush and FetchRotTable
+#: (``python benchmarks/robot_travel.py``: 0.0843, 0.0529 and 0.0272 m after 1, 10 and 15 substeps), times 1.3 and
+#: rounded up (the contact screen's 0.12 m has the same headroom over its 0.093 m). Keys: the substeps of
+#: :data:`PROBE_CUTOFF_SUBSTEPS`.
+REMAINING_TRAVEL = {5: 0.096, 10: 0.069, 15: 0.036}
+#: Substeps after which a probe that has not touched the object so far is stopped if no robot geom can reach the object
+#: any more within the step.
+PROBE_CUTOFF_SUBSTEPS = (5, 10, 15)
 #: Extra speed (m/s) allowed to the object on top of its current speed when bounding how far it can move in a step
 #: without the robot (gravity is added separately; the FetchRotTable table moves a block at < 0.45 m/s).
 OBJECT_EXTRA_SPEED = 0.5
@@ -223,6 +236,29 @@ def gripper_object_contact(data: mujoco.MjData, gripper_geoms: np.ndarray, objec
     return bool(np.any((gripper_geoms[g1] & object_geoms[g2]) | (gripper_geoms[g2] & object_geoms[g1])))
 
 
+def _unique_rows_in_order(rows: np.ndarray) -> np.ndarray:
+    """The distinct rows of ``rows``, each at its first position."""
+    _, first = np.unique(rows, axis=0, return_index=True)
+    return rows[np.sort(first)]
+
+
+def _pair_table(mask_a: np.ndarray, mask_b: np.ndarray) -> np.ndarray:
+    """Symmetric ``(ngeom, ngeom)`` table that is true for geom pairs with one geom in each mask."""
+    table = np.zeros((mask_a.size, mask_a.size), dtype=bool)
+    table[np.ix_(mask_a, mask_b)] = True
+    table[np.ix_(mask_b, mask_a)] = True
+    return table
+
+
+def _contact_in_table(data: mujoco.MjData, pair_table: np.ndarray) -> bool:
+    """Whether the current contact list has a pair marked in ``pair_table`` (one lookup; about twice as fast as
+    :func:`gripper_object_contact`, which matters when it runs after every substep of every probe)."""
+    if data.ncon == 0:
+        return False
+    pairs = data.contact.geom
+    return bool(pair_table[pairs[:, 0], pairs[:, 1]].any())
+
+
 def _robot_collision_geoms(model: mujoco.MjModel) -> np.ndarray:
     """Indices of the geoms of ``robot0:*`` bodies that take part in collisions."""
     names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(b)) or "" for b in model.geom_bodyid]
@@ -249,6 +285,12 @@ class InfluenceLabelWrapper(gym.Wrapper):
       answer the probes would give. ``screen_distance=None`` switches the screen off.
     * *early exit*: the spread can only grow with more probes, so probing stops at the first pair that is more than
       ``tolerance`` apart.
+    * *probe cut-off*: each probe after the first (zero) runs its substeps one ``mj_step`` at a time and watches the
+      contact list; after the substeps of :data:`PROBE_CUTOFF_SUBSTEPS`, a probe that has not touched the object yet
+      and whose robot can no longer reach it within the step (the screen's test with :data:`REMAINING_TRAVEL` as
+      margin) is stopped: without a robot–object contact in any collision pass of the step its object position is
+      the no-contact one, which the zero probe already gave (when the zero probe itself touched the object, no probe
+      is cut off). ``probe_cutoff=False`` switches it off.
 
     ``is_contact`` is whether a gripper geom (gripper link or a finger) and the object are in MuJoCo's contact list
     in any of the real step's substeps. The wrapper runs the substeps one ``mj_step`` at a time (bit-identical to
@@ -258,10 +300,13 @@ class InfluenceLabelWrapper(gym.Wrapper):
 
     :param env: the env to label.
     :param tolerance: metres; the default :data:`DEFAULT_TOLERANCE` is far above the measured numerical noise.
-    :param probe_actions: ``(n, 4)`` probe actions; default :func:`default_probe_actions`.
+    :param probe_actions: ``(n, 4)`` probe actions; default :func:`default_probe_actions`. On an env with a blocked
+        gripper (FetchPush) the gripper command is ignored by the env, so it is set to 0 and duplicates are dropped
+        (15 distinct default probes instead of 23; same labels).
     :param screen_distance: reach margin of the contact screen in metres (:data:`DEFAULT_SCREEN_DISTANCE`), or
         ``None`` to always simulate the probes.
     :param early_exit: stop probing at the first pair of probes that disagree.
+    :param probe_cutoff: stop a probe early once it can no longer touch the object (see above).
     """
 
     def __init__(
@@ -271,6 +316,7 @@ class InfluenceLabelWrapper(gym.Wrapper):
         probe_actions: np.ndarray | None = None,
         screen_distance: float | None = DEFAULT_SCREEN_DISTANCE,
         early_exit: bool = True,
+        probe_cutoff: bool = True,
     ) -> None:
         super().__init__(env)
         u: Any = env.unwrapped
@@ -278,8 +324,14 @@ class InfluenceLabelWrapper(gym.Wrapper):
         self.probe_actions = default_probe_actions() if probe_actions is None else np.asarray(probe_actions, dtype=np.float64)
         if self.probe_actions.ndim != 2 or self.probe_actions.shape[1] != 4 or len(self.probe_actions) < 2:
             raise ValueError(f"probe_actions must have shape (n >= 2, 4), got {self.probe_actions.shape}")
+        if getattr(u, "block_gripper", False):
+            # FetchPush ignores the gripper command (_set_action zeroes it), so probes that differ only in it are the
+            # same simulation: keep the first of each (the zero probe stays first).
+            movement_only = np.column_stack((self.probe_actions[:, :3], np.zeros(len(self.probe_actions))))
+            self.probe_actions = _unique_rows_in_order(movement_only)
         self.screen_distance = screen_distance
         self.early_exit = early_exit
+        self.probe_cutoff = probe_cutoff
         model = u.model
         self._qpos_adr = _object_qpos_adr(model)
         self._obj_dof_adr = int(model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)])
@@ -287,6 +339,12 @@ class InfluenceLabelWrapper(gym.Wrapper):
         self._object_geoms = _body_geom_mask(model, (OBJECT_BODY,))
         self._object_geom_ids = np.flatnonzero(self._object_geoms)
         self._robot_geom_ids = _robot_collision_geoms(model)
+        robot_geoms = np.zeros(model.ngeom, dtype=bool)
+        robot_geoms[self._robot_geom_ids] = True
+        self._robot_object_pairs = _pair_table(robot_geoms, self._object_geoms)
+        self._gripper_object_pairs = _pair_table(self._gripper_geoms, self._object_geoms)
+        # Contacts only matter up to the last cut-off check (probe 0 excepted, which always runs to the end).
+        self._last_cutoff_substep = max(REMAINING_TRAVEL)
         self._robot_reach = model.geom_rbound[self._robot_geom_ids] + model.geom_margin[self._robot_geom_ids]
         self._object_reach = model.geom_rbound[self._object_geom_ids] + model.geom_margin[self._object_geom_ids]
         self._object_margin = model.geom_margin[self._object_geom_ids]
@@ -294,8 +352,10 @@ class InfluenceLabelWrapper(gym.Wrapper):
         #: Next object positions of the probes simulated for the last label (fewer rows after an early exit),
         #: or ``None`` when the screen decided it.
         self.last_probe_positions: np.ndarray | None = None
-        #: Probes simulated so far (for cost accounting).
+        #: Probes simulated so far (for cost accounting; a cut-off probe counts as one).
         self.n_probe_steps = 0
+        #: Substeps simulated by the probes so far (for cost accounting).
+        self.n_probe_substeps = 0
 
     def contact_impossible(self) -> bool:
         """The contact screen: ``True`` when no robot geom can reach the object within the coming step.
@@ -308,9 +368,15 @@ class InfluenceLabelWrapper(gym.Wrapper):
         if self.screen_distance is None:
             return False
         u: Any = self.env.unwrapped
-        model, data, dt = u.model, u.data, u.dt
+        return self._out_of_reach(self.screen_distance, u.dt)
+
+    def _out_of_reach(self, robot_travel: float, seconds: float) -> bool:
+        """Whether every collidable robot geom stays farther from the object than it and the object can close in
+        ``seconds``, the robot moving at most ``robot_travel`` metres (see :meth:`contact_impossible`)."""
+        u: Any = self.env.unwrapped
+        model, data = u.model, u.data
         speed = float(np.linalg.norm(data.qvel[self._obj_dof_adr : self._obj_dof_adr + 3]))
-        reach = self.screen_distance + (speed + OBJECT_EXTRA_SPEED) * dt + 9.81 * dt * dt
+        reach = robot_travel + (speed + OBJECT_EXTRA_SPEED) * seconds + 9.81 * seconds * seconds
         robot_xpos = data.geom_xpos[self._robot_geom_ids]
         for g, obj_reach, obj_margin in zip(self._object_geom_ids, self._object_reach, self._object_margin, strict=True):
             sphere_gaps = np.linalg.norm(robot_xpos - data.geom_xpos[g], axis=1) - self._robot_reach - obj_reach
@@ -321,6 +387,37 @@ class InfluenceLabelWrapper(gym.Wrapper):
                     return False
         return True
 
+    def _run_probe(self, action: np.ndarray, cutoff: bool) -> tuple[bool, bool]:
+        """Simulate one probe step from the current state, substep by substep.
+
+        :return: ``(finished, touched)``: ``finished`` is ``False`` when the probe was cut off (it cannot touch the
+            object in this step any more and has not touched it, so its object position is the no-contact one);
+            ``touched`` is whether a robot–object pair appeared in the contact list of any collision pass (with
+            ``cutoff``, of the passes up to the last cut-off check: later ones cannot change the outcome).
+        """
+        u: Any = self.env.unwrapped
+        model, data, n_substeps = u.model, u.data, u.n_substeps
+        u._set_action(np.clip(action, u.action_space.low, u.action_space.high))
+        touched = False
+        watch_until = self._last_cutoff_substep if cutoff else n_substeps
+        pairs = self._robot_object_pairs
+        for substep in range(1, n_substeps + 1):
+            mujoco.mj_step(model, data)
+            if touched or substep > watch_until:
+                continue
+            touched = _contact_in_table(data, pairs)
+            if (
+                cutoff
+                and not touched
+                and substep in REMAINING_TRAVEL
+                and self._out_of_reach(REMAINING_TRAVEL[substep], (n_substeps - substep + 1) * model.opt.timestep)
+            ):
+                self.n_probe_substeps += substep
+                return False, False
+        u._step_callback()
+        self.n_probe_substeps += n_substeps
+        return True, touched
+
     def label(self) -> bool:
         """Influence label of the current state (simulates the probes if needed; the state is left unchanged)."""
         if self.contact_impossible():
@@ -330,23 +427,32 @@ class InfluenceLabelWrapper(gym.Wrapper):
         adr = self._qpos_adr
         snap = snapshot(self.env, include_rng=False, into=self._scratch)
         positions = np.empty((len(self.probe_actions), 3))
-        n = 0
+        n = n_finished = 0
         influence = False
+        cutoff = False
         try:
             for i, a in enumerate(self.probe_actions):
                 if i > 0:
                     restore(self.env, snap)
-                _simulate_step(u, a)
-                positions[i] = u.data.qpos[adr : adr + 3]
+                finished, touched = self._run_probe(a, cutoff=cutoff)
                 n = i + 1
-                if i > 0 and np.sqrt(np.max(np.sum((positions[:i] - positions[i]) ** 2, axis=1))) > self.tolerance:
-                    influence = True
-                    if self.early_exit:
-                        break
+                if i == 0:
+                    # A cut-off probe ends where the zero probe did only if the zero probe touched nothing.
+                    cutoff = self.probe_cutoff and not touched
+                if not finished:
+                    continue
+                positions[n_finished] = u.data.qpos[adr : adr + 3]
+                n_finished += 1
+                if n_finished > 1:
+                    newest = positions[n_finished - 1]
+                    if np.sqrt(np.max(np.sum((positions[: n_finished - 1] - newest) ** 2, axis=1))) > self.tolerance:
+                        influence = True
+                        if self.early_exit:
+                            break
         finally:
             restore(self.env, snap)
         self.n_probe_steps += n
-        self.last_probe_positions = positions[:n].copy()
+        self.last_probe_positions = positions[:n_finished].copy()
         return influence
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -354,7 +460,7 @@ class InfluenceLabelWrapper(gym.Wrapper):
         influence = self.label()
         u: Any = self.env.unwrapped
         model, data, n_substeps = u.model, u.data, u.n_substeps
-        gripper_geoms, object_geoms = self._gripper_geoms, self._object_geoms
+        pairs = self._gripper_object_pairs
         contact = False
 
         def stepping_with_contacts(_action: Any) -> None:
@@ -362,7 +468,7 @@ class InfluenceLabelWrapper(gym.Wrapper):
             for _ in range(n_substeps):
                 mujoco.mj_step(model, data)
                 if not contact:
-                    contact = gripper_object_contact(data, gripper_geoms, object_geoms)
+                    contact = _contact_in_table(data, pairs)
 
         u._mujoco_step = stepping_with_contacts
         try:

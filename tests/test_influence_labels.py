@@ -108,7 +108,7 @@ def test_snapshot_restore_is_exact(env_id: str) -> None:
 def _brute_force_check(env_id: str, n_states: int, n_random: int = 64, episode_len: int = 50) -> dict[str, float]:
     """Compare the wrapper's labels with a brute force over uniform random actions on visited states."""
     env = InfluenceLabelWrapper(gym.make(env_id))
-    exact = InfluenceLabelWrapper(gym.make(env_id), screen_distance=None, early_exit=False)
+    exact = InfluenceLabelWrapper(gym.make(env_id), screen_distance=None, early_exit=False, probe_cutoff=False)
     rng = np.random.default_rng(123)
     stats = {"states": 0, "brute_pos": 0, "probe_pos": 0, "miss": 0, "extra": 0, "screened": 0, "max_screened_spread": 0.0}
     for _ in _visit_states(env, n_states, seed=7, episode_len=episode_len):
@@ -117,7 +117,7 @@ def _brute_force_check(env_id: str, n_states: int, n_random: int = 64, episode_l
         snap = snapshot(env, include_rng=False)
         restore(exact, snap)  # same model: run the full probe set from the identical state
         full = exact.label()
-        assert label == full, "the contact screen or the early exit changed a label"
+        assert label == full, "the contact screen, the probe cut-off or the early exit changed a label"
         brute = counterfactual_object_positions(env, rng.uniform(-1, 1, (n_random, 4)))
         brute_pos = has_influence(brute, DEFAULT_TOLERANCE)
         if screened:
@@ -218,6 +218,43 @@ def test_probe_set_and_validation() -> None:
         InfluenceLabelWrapper(gym.make("FetchPush-v4"), probe_actions=np.zeros((1, 4)))
     with pytest.raises(ValueError):
         InfluenceLabelWrapper(gym.make("FetchReach-v4"))
+
+
+def test_blocked_gripper_probes_are_deduplicated_exactly() -> None:
+    """FetchPush ignores the gripper command: probes that differ only in it end bit-identically, so 15 distinct
+    probes (zero first) give the labels of all 23."""
+    env = InfluenceLabelWrapper(gym.make("FetchPush-v4"))
+    probes = env.probe_actions
+    assert probes.shape == (15, 4) and np.array_equal(probes[0], np.zeros(4))
+    assert np.all(probes[:, 3] == 0) and len(np.unique(probes, axis=0)) == 15
+    full = default_probe_actions()
+    assert {tuple(p[:3]) for p in full} == {tuple(p[:3]) for p in probes}
+    checked = 0
+    for _ in _visit_states(env, 30, seed=5, episode_len=15):
+        gripper_variants = full.copy()
+        gripper_variants[:, 3] = 0.0
+        np.testing.assert_array_equal(
+            counterfactual_object_positions(env, full), counterfactual_object_positions(env, gripper_variants)
+        )
+        checked += 1
+    assert checked == 30
+    pick = InfluenceLabelWrapper(gym.make("FetchPickAndPlace-v4"))  # a working gripper keeps all 23
+    assert pick.probe_actions.shape == (23, 4)
+
+
+def test_probe_cutoff_counts_fewer_substeps_for_the_same_labels() -> None:
+    """The cut-off saves simulated substeps (the labels are checked against the uncut full probe set above)."""
+    cut = InfluenceLabelWrapper(gym.make("FetchPickAndPlace-v4"))
+    uncut = InfluenceLabelWrapper(gym.make("FetchPickAndPlace-v4"), probe_cutoff=False)
+    rng = np.random.default_rng(3)
+    for episode in range(2):
+        cut.reset(seed=episode)
+        uncut.reset(seed=episode)
+        for _ in range(40):
+            action = rng.uniform(-1, 1, 4)
+            assert cut.step(action)[-1]["has_influence"] == uncut.step(action)[-1]["has_influence"]
+    assert uncut.n_probe_substeps == 20 * uncut.n_probe_steps  # every probe runs its 20 substeps
+    assert cut.n_probe_substeps < 0.8 * uncut.n_probe_substeps
 
 
 def test_benchmark_smoke() -> None:

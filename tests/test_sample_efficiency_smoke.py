@@ -6,26 +6,32 @@ import subprocess
 import sys
 from pathlib import Path
 
+import yaml
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sample_efficiency.py"
 
 
 def test_sample_efficiency_smoke(tmp_path: Path) -> None:
     out = tmp_path / "se"
     command = [sys.executable, str(SCRIPT), "--env", "OneDSlide-v0", "--smoke", "--seeds", "0", "--out", str(out)]
+    command += ["--arm", "prio-a0.5", "cai-prio", "cai.alpha=0.5"]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
     with (out / "OneDSlide-v0_success.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    # 12 smoke episodes, evaluated every 4: episodes 4, 8, 12 for each of the two presets.
+    # 12 smoke episodes, evaluated every 4: episodes 4, 8, 12 for each of the two presets and the arm.
     assert sorted({(r["preset"], int(r["episode"])) for r in rows}) == sorted(
-        (preset, episode) for preset in ("her", "cai-prio") for episode in (4, 8, 12)
+        (preset, episode) for preset in ("her", "cai-prio", "prio-a0.5") for episode in (4, 8, 12)
     )
+    arm_config = yaml.safe_load((out / "runs" / "OneDSlide-v0_prio-a0.5_s0" / "config.yaml").read_text())
+    assert (arm_config["preset"], arm_config["cai"]["alpha"]) == ("cai-prio", 0.5)
     assert all(0.0 <= float(r["success"]) <= 1.0 for r in rows)
     summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
     cai = summary["presets"]["cai-prio"]["seeds"]["0"]
     her = summary["presets"]["her"]["seeds"]["0"]
     assert cai["model_train_s"] > 0.0 and cai["rescore_s"] > 0.0  # the CAI run trained its model and rescored
     assert her["model_train_s"] == 0.0  # the baseline has no model
+    assert summary["presets"]["prio-a0.5"]["seeds"]["0"]["model_train_s"] > 0.0
     assert (out / "OneDSlide-v0_success.png").stat().st_size > 1000
     # A second call resumes nothing (budget reached) and only re-summarizes.
     again = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
