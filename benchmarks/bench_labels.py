@@ -14,6 +14,7 @@ Pin to one core with ``taskset -c 0`` for clean numbers.
 """
 
 import argparse
+import json
 import os
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -99,6 +100,7 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="a few steps per env (seconds)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--policy", choices=("random", "approach"), default="random")
+    parser.add_argument("--json", type=str, default=None, help="write the results here")
     args = parser.parse_args()
     n_episodes, n_steps = (1, 10) if args.smoke else (args.episodes, 50)
     print(f"policy={args.policy}, {n_episodes} episode(s) x {n_steps} steps per env, pid {os.getpid()}")
@@ -107,8 +109,9 @@ def main() -> None:
         f" {'cpu: plain':>10s} {'labelled':>8s} {'mean':>6s} {'no cut-off mean':>15s} |"
         f" {'probe steps':>11s} {'no cut-off':>10s} {'positives':>9s} {'screened':>8s}"
     )
+    results = {}
     for env_id in ENV_IDS:
-        r = bench(env_id, n_episodes, n_steps, args.policy)
+        r = results[env_id] = bench(env_id, n_episodes, n_steps, args.policy)
         print(
             f"{env_id:26s} {r['steps']:5d} | {r['plain_ms']:11.2f} {r['label_ms']:20.2f} {r['label_mean_ms']:6.2f} |"
             f" {r['plain_cpu_ms']:10.2f} {r['label_cpu_ms']:8.2f} {r['label_cpu_mean_ms']:6.2f}"
@@ -119,6 +122,9 @@ def main() -> None:
     print("ms = milliseconds per env step, medians unless 'mean'; wall = perf_counter, cpu = this thread's CPU time")
     print("labelled step = contact screen + probes (early exit, cut-off) + the real step with per-substep contact checks")
     print("probe steps = simulated probe substeps per labelled step / substeps per step; target: <= 10 ms per labelled step")
+    if args.json:
+        with open(args.json, "w") as file:
+            json.dump({"policy": args.policy, "episodes": n_episodes, "steps_per_episode": n_steps, "results": results}, file)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ machine's matmul speed. Median of several repeats.
 """
 
 import argparse
+import json
 import os
 import platform
 import statistics
@@ -74,7 +75,7 @@ def flops_per_state(model: CAIModel, n_actions: int) -> float:
     return 2.0 * n_actions * sum(layer.in_features * layer.out_features for layer in linear)
 
 
-def bench_one(obs_dim: int, args: argparse.Namespace) -> None:
+def bench_one(obs_dim: int, args: argparse.Namespace) -> dict[str, float]:
     model = make_model(obs_dim, args.action_dim, args.target_dim, tuple(args.hidden))
     space = spaces.Box(-1.0, 1.0, (args.action_dim,), dtype=np.float32)
     scorer = CAIScorer(model, space, n_actions=args.n_actions, seed=0, chunk_size=args.chunk_size)
@@ -90,11 +91,23 @@ def bench_one(obs_dim: int, args: argparse.Namespace) -> None:
         f"achieved/matmul {score_rate / matmul_rate:6.1%}  "
         f"500k transitions ≈ {500_000 / score_rate:.1f} s (from the rate)"
     )
+    result = {
+        "obs_dim": obs_dim,
+        "chunk": scorer.chunk_size,
+        "scorer_states_per_s": score_rate,
+        "matmul_states_per_s": matmul_rate,
+        "matmul_gflops": gflops,
+        "ratio": score_rate / matmul_rate,
+        "seconds_per_500k": 500_000 / score_rate,
+    }
     if args.time_transitions:
         big = np.random.default_rng(1).normal(size=(args.time_transitions, obs_dim)).astype(np.float32)
         start = time.perf_counter()
         scorer(big)
-        print(f"obs_dim {obs_dim:3d}  scored {args.time_transitions} transitions in {time.perf_counter() - start:.1f} s")
+        elapsed = time.perf_counter() - start
+        result["timed_transitions"], result["timed_seconds"] = args.time_transitions, elapsed
+        print(f"obs_dim {obs_dim:3d}  scored {args.time_transitions} transitions in {elapsed:.1f} s")
+    return result
 
 
 def main() -> None:
@@ -110,6 +123,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads (default: all cores)")
     parser.add_argument("--time-transitions", type=int, default=0, help="also time one call on this many states")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, runs in a few seconds")
+    parser.add_argument("--json", type=str, default=None, help="write the results here")
     args = parser.parse_args()
     if args.smoke:
         args.obs_dims, args.hidden, args.n_states, args.repeats, args.time_transitions = [25], [64, 64], 128, 1, 0
@@ -119,8 +133,12 @@ def main() -> None:
         f"torch {th.__version__}, {th.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
         f"float32, hidden {args.hidden}, {args.n_states} states per call, median of {args.repeats}"
     )
-    for obs_dim in args.obs_dims:
-        bench_one(obs_dim, args)
+    results = [bench_one(obs_dim, args) for obs_dim in args.obs_dims]
+    if args.json:
+        settings = {key: value for key, value in vars(args).items() if key != "json"}
+        with open(args.json, "w") as file:
+            output = {"threads": th.get_num_threads(), "torch": th.__version__, "settings": settings, "results": results}
+            json.dump(output, file)
 
 
 if __name__ == "__main__":
