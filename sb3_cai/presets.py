@@ -123,7 +123,7 @@ ENV_SETTINGS: dict[str, Config] = {
     # state), so that the model costs about as much as the agent, and the model is the paper's 1D-Slide network
     # (Table S1: 4 x 128 ReLU, spectral norm, no input normalisation, variance in [1e-6, 5]). The Fetch network
     # (4 x 256 Tanh, input BatchNorm) detects 1D-Slide influence far worse from a few hundred episodes (ROC-AUC 0.74-0.97,
-    # AP 0.10-0.35 against 0.99 / 0.65-0.90, docs/results_sample_efficiency.md), which made prioritization hurt.
+    # AP 0.10-0.35 against 0.99 / 0.65-0.90, docs/results_sample_efficiency.md).
     "OneDSlide-v0": {
         "episodes": 3_000,
         "cai": {
