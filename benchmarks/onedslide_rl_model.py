@@ -12,6 +12,7 @@ Needs the 1D-Slide data of ``benchmarks/influence_detection.py`` (``results/cach
 
     python benchmarks/influence_detection.py --env OneDSlide-v0 --out results/influence   # builds the data once
     python benchmarks/onedslide_rl_model.py --seeds 0 1
+    python benchmarks/onedslide_rl_model.py --smoke      # tiny random-policy data and models, seconds (tests)
 """
 
 from __future__ import annotations
@@ -57,22 +58,39 @@ def transitions(data: dict[str, np.ndarray], episodes: np.ndarray) -> tuple[np.n
     return obs, actions, delta, data["has_influence"][episodes].reshape(-1)
 
 
+def smoke_data() -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Tiny labelled random-policy train (60 episodes) and test (40 episodes) sets of 1D-Slide."""
+    env = idata.make_labelled_env(idata.make_plan("OneDSlide-v0", smoke=True))
+    policy = idata.random_policy(env.action_space, seed=0)
+    train, test = idata.rollout(env, [policy], 60, seed=1), idata.rollout(env, [policy], 40, seed=2)
+    train["source"] = np.zeros(60, dtype=int)
+    return train, test
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cache", type=Path, default=Path("results/cache/influence"))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--smoke", action="store_true", help="tiny data and models (seconds)")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
-    train = idata.load_split(args.cache, "OneDSlide-v0", "train")
-    test = idata.load_split(args.cache, "OneDSlide-v0", "test")
+    budgets, architectures = BUDGETS, ARCHITECTURES
+    if args.smoke:
+        train, test = smoke_data()
+        budgets = ((20, 30), (60, 40))
+        architectures = {name: {**arch, "hidden_sizes": (16, 16)} for name, arch in ARCHITECTURES.items()}
+        args.seeds = args.seeds[:1]
+    else:
+        train = idata.load_split(args.cache, "OneDSlide-v0", "train")
+        test = idata.load_split(args.cache, "OneDSlide-v0", "test")
     test_obs, _, _, test_labels = transitions(test, np.arange(len(test["obs"])))
     random_episodes = np.flatnonzero(train["source"] == 0)
     space = spaces.Box(-1.0, 1.0, (train["actions"].shape[-1],), np.float32)
     print(f"{'episodes':>8s} {'minibatches':>11s} {'model':22s} seed {'ROC-AUC':>7s} {'AP':>6s} {'seconds':>7s}")
-    for n_episodes, n_batches in BUDGETS:
+    for n_episodes, n_batches in budgets:
         chosen = random_episodes[:n_episodes] if n_episodes <= len(random_episodes) else np.arange(n_episodes)
         obs, actions, delta, _ = transitions(train, chosen)
-        for name, arch in ARCHITECTURES.items():
+        for name, arch in architectures.items():
             for seed in args.seeds:
                 th.manual_seed(seed)
                 model = CAIModel(obs.shape[1], actions.shape[1], delta.shape[1], target_scale=1.0, **arch)
