@@ -149,6 +149,39 @@ def time_split(run_dir: Path) -> dict[str, float]:
     return totals
 
 
+#: ``cai/`` TensorBoard scalars summarised per run by :func:`cai_diagnostics`: (tag, key, reduction).
+DIAGNOSTIC_TAGS = (
+    ("cai/roc_auc", "online_roc_auc", "mean"),
+    ("cai/average_precision", "online_ap", "mean"),
+    ("cai/top10_priority_mass", "top10_priority_mass", "last"),
+    ("cai/top1pct_priority_mass", "top1pct_priority_mass", "last"),
+)
+
+
+def cai_diagnostics(run_dir: Path) -> dict[str, float | None]:
+    """How good the CAI model was and how peaked the priorities were: the mean over model rounds of the online ROC-AUC
+    and average precision of the scores against the env's labels (where it has them) and the last round's sampling
+    share of the top 10 / top 1 % episodes. ``None`` where a run logged no such tag (e.g. the HER baseline).
+
+    :param run_dir: The run directory.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    values: dict[str, list[float]] = {key: [] for _, key, _ in DIAGNOSTIC_TAGS}
+    for events in sorted((run_dir / "tb").glob("*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        tags = accumulator.Tags()["scalars"]
+        for tag, key, _ in DIAGNOSTIC_TAGS:
+            if tag in tags:
+                values[key] += [event.value for event in accumulator.Scalars(tag)]
+    out: dict[str, float | None] = {}
+    for _, key, reduction in DIAGNOSTIC_TAGS:
+        series = values[key]
+        out[key] = None if not series else float(np.mean(series) if reduction == "mean" else series[-1])
+    return out
+
+
 def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path, out: Path) -> dict[str, Any]:
     """Collect the runs into a CSV, a plot and a summary (JSON and Markdown).
 
@@ -180,6 +213,7 @@ def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path,
                 "episodes_to_50": episodes_to_reach(rows, 0.5),
                 "episodes_to_80": episodes_to_reach(rows, 0.8),
                 **time_split(runs_dir / run_name(env_id, preset, seed)),
+                **cai_diagnostics(runs_dir / run_name(env_id, preset, seed)),
             }
         for key in ("episodes_to_50", "episodes_to_80"):
             values = [s[key] for s in entry["seeds"].values()]
@@ -188,6 +222,9 @@ def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path,
         entry["mean_final_success"] = float(np.mean(finals)) if finals else None
         totals = [s["total_s"] for s in entry["seeds"].values() if np.isfinite(s["total_s"])]
         entry["median_wall_s"] = float(np.median(totals)) if totals else None
+        for _, key, _ in DIAGNOSTIC_TAGS:
+            found = [s[key] for s in entry["seeds"].values() if s[key] is not None]
+            entry[f"mean_{key}"] = float(np.mean(found)) if found else None
         summary["presets"][preset] = entry
     baseline = summary["presets"][presets[0]]
     for preset in presets[1:]:
@@ -251,15 +288,18 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     lines = [
         f"### {summary['env']}",
         "",
-        "| preset | seeds | episodes trained | mean final success | median episodes to 50 % | to 80 % | median wall s |",
-        "|---|---|---|---|---|---|---|",
+        "| preset | seeds | episodes trained | mean final success | median episodes to 50 % | to 80 % | median wall s | "
+        "online ROC-AUC / AP | top-10 episodes' share |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for preset, entry in summary["presets"].items():
         trained = [s["episodes_trained"] for s in entry["seeds"].values()]
         lines.append(
             f"| {preset} | {len(entry['seeds'])} | {fmt(float(min(trained)) if trained else None)} | "
             f"{fmt(entry['mean_final_success'])} | {fmt(entry['median_episodes_to_50'])} | "
-            f"{fmt(entry['median_episodes_to_80'])} | {fmt(entry['median_wall_s'])} |"
+            f"{fmt(entry['median_episodes_to_80'])} | {fmt(entry['median_wall_s'])} | "
+            f"{fmt(entry['mean_online_roc_auc'])} / {fmt(entry['mean_online_ap'])} | "
+            f"{fmt(entry['mean_top10_priority_mass'])} |"
         )
     return "\n".join(lines) + "\n"
 
