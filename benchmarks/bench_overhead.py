@@ -197,6 +197,9 @@ def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:
         "agent_update_seconds": timer.agent_seconds,
         "model_train_seconds": training.train_seconds if training else 0.0,
         "rescore_seconds": training.rescore_seconds if training else 0.0,
+        "agent_updates": int(model._n_updates),
+        "model_minibatches": int(training.trainer.n_updates) if training and training.trainer else 0,
+        "rescored_transitions": training.rescored_transitions if training else 0,
     }
     result["other_seconds"] = (
         total - result["agent_update_seconds"] - result["model_train_seconds"] - result["rescore_seconds"]
@@ -210,6 +213,53 @@ def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:
         }
     env.close()
     return result
+
+
+def project_full_budget(
+    results: dict[str, Any], sizes: Sizes, budget: int, episode_steps: int = 50, buffer_size: int = 500_000
+) -> dict[str, dict[str, float]]:
+    """Extrapolate a whole run of ``budget`` episodes from the unit costs measured here.
+
+    Unit costs: seconds per agent update, per env episode (action selection, env steps, storing; for the CAI arms
+    also active exploration and scoring new episodes: their "other" time), per model minibatch and per rescored
+    transition. Counts: ``(budget - warm-up) x gradient_steps`` updates; the schedule's minibatches summed over its rounds
+    (for ``cai-fast`` scaled by the share of the scheduled minibatches its early stopping actually ran); per round a
+    rescore of the whole buffer (``cai``) or of the newest ``rescore_newest`` episodes with a full rescore every
+    ``full_rescore_every`` episodes (``cai-fast``); nothing after the schedule's end.
+
+    :return: per arm, projected seconds (total and split) and the ratio to ``her``.
+    """
+    her = results["her"]
+    per_update = her["agent_update_seconds"] / max(her["agent_updates"], 1)
+    n_updates = max(budget - sizes.warmup_episodes, 0) * sizes.gradient_steps
+    schedule = sizes.schedule
+    rounds = [i for i in schedule.round_episode_indices(budget) if schedule.n_batches(i) > 0]
+    scheduled_so_far = sum(schedule.n_batches(i) for i in schedule.round_episode_indices(her["episodes"]))
+    out: dict[str, dict[str, float]] = {}
+    for arm, r in results.items():
+        other = r["other_seconds"] / max(r["episodes"], 1) * budget
+        agent = per_update * n_updates
+        model_s = rescore_s = 0.0
+        if arm != "her":
+            per_batch = r["model_train_seconds"] / max(r["model_minibatches"], 1)
+            per_state = r["rescore_seconds"] / max(r["rescored_transitions"], 1)
+            share = r["model_minibatches"] / max(scheduled_so_far, 1) if arm == "cai-fast" else 1.0
+            model_s = per_batch * share * sum(schedule.n_batches(i) for i in rounds)
+            states = 0
+            last_full = 0
+            for i in rounds:
+                stored = min((i + 1) * episode_steps, buffer_size)
+                if arm == "cai-fast" and (i + 1) - last_full < sizes.full_rescore_every:
+                    stored = min(stored, sizes.rescore_newest * episode_steps)
+                else:
+                    last_full = i + 1
+                states += stored
+            rescore_s = per_state * states
+        total = other + agent + model_s + rescore_s
+        out[arm] = {"total_s": total, "agent_s": agent, "model_s": model_s, "rescore_s": rescore_s, "other_s": other}
+    for arm in out:
+        out[arm]["ratio"] = out[arm]["total_s"] / out["her"]["total_s"]
+    return out
 
 
 def main() -> None:
@@ -252,10 +302,19 @@ def main() -> None:
             f"{arm}/her: {ratio['mean']:.2f}x (mean s/episode, incl. model rounds), {ratio['median']:.2f}x (median), "
             f"{ratio['cpu']:.2f}x (process CPU time)"
         )
+    budget = 20_000 if not args.smoke else 40
+    projection = project_full_budget(results, sizes, budget)
+    for arm, p in projection.items():
+        print(
+            f"projected {budget}-episode run, {arm:9s}: {p['total_s'] / 3600:.1f} h (agent {p['agent_s'] / 3600:.1f} h, "
+            f"model {p['model_s'] / 3600:.1f} h, rescoring {p['rescore_s'] / 3600:.1f} h, other {p['other_s'] / 3600:.1f} h)"
+            f" = {p['ratio']:.2f}x her"
+        )
     first_cai = next(iter(ratios), None)
     output = {
         **results,
         "ratios": ratios,
+        "projection": {"budget_episodes": budget, "arms": projection},
         "ratio_median_episode_seconds": ratios[first_cai]["median"] if first_cai else float("nan"),
         "ratio_mean_episode_seconds": ratios[first_cai]["mean"] if first_cai else float("nan"),
         "settings": {"episodes": sizes.episodes, "smoke": args.smoke, "batches_scale": args.batches_scale, "seed": args.seed},

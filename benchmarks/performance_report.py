@@ -171,6 +171,22 @@ def overhead_section(data: dict[str, Any]) -> list[str]:
             f"{r['cpu_seconds']:.0f} | {r['agent_update_seconds']:.0f} | {r['model_train_seconds']:.0f} | "
             f"{r['rescore_seconds']:.0f} | {r['other_seconds']:.0f} | {ratio_cells} |"
         )
+    projection = data.get("projection")
+    if projection:
+        lines += [
+            "",
+            f"Projected over a whole run of {projection['budget_episodes']:,} episodes from the unit costs measured above "
+            "(seconds per agent update, per env episode, per model minibatch, per rescored transition; the schedule's "
+            "rounds and buffer sizes; `project_full_budget` in `bench_overhead.py`):",
+            "",
+            "| arm | hours | agent updates h | model training h | rescoring h | other h | ratio to her |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for arm, p in projection["arms"].items():
+            lines.append(
+                f"| {arm} | {p['total_s'] / 3600:.1f} | {p['agent_s'] / 3600:.1f} | {p['model_s'] / 3600:.1f} | "
+                f"{p['rescore_s'] / 3600:.1f} | {p['other_s'] / 3600:.1f} | **{p['ratio']:.2f}×** |"
+            )
     return [*lines, "", f"- {_run_line(data)}", ""]
 
 

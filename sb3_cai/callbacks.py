@@ -176,6 +176,8 @@ class CAIModelTrainingCallback(BaseCallback):
         #: Cumulative seconds spent training the model and rescoring (for overhead measurements).
         self.train_seconds = 0.0
         self.rescore_seconds = 0.0
+        #: Cumulative transitions rescored after rounds (for overhead measurements).
+        self.rescored_transitions = 0
         #: Metrics of the last round (the values logged under ``cai/``).
         self.last_round_metrics: dict[str, float] = {}
         self._episodes_at_last_check = 0
@@ -401,6 +403,7 @@ class CAIModelTrainingCallback(BaseCallback):
             n = buffer.rescore(self.scorer, newest_episodes=self.rescore_newest_only)
         seconds = time.perf_counter() - start
         self.rescore_seconds += seconds
+        self.rescored_transitions += int(n)
         return int(n), seconds
 
     def _score_metrics(self, buffer: CAIHerReplayBuffer) -> dict[str, float]:
