@@ -207,6 +207,8 @@ def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path,
     for preset in presets:
         entry: dict[str, Any] = {"seeds": {}}
         for seed, rows in curves[preset].items():
+            if not rows:
+                continue  # not started (yet): not counted as a seed
             entry["seeds"][seed] = {
                 "episodes_trained": rows[-1]["episode"] if rows else 0,
                 "final_success": rows[-1]["success_rate"] if rows else None,

@@ -27,7 +27,6 @@ import numpy as np
 __all__ = [
     "DEFAULT_SCREEN_DISTANCE",
     "DEFAULT_TOLERANCE",
-    "PROBE_CUTOFF_SUBSTEPS",
     "REMAINING_TRAVEL",
     "EnvSnapshot",
     "InfluenceLabelWrapper",
@@ -52,15 +51,12 @@ DEFAULT_TOLERANCE = 1e-4
 DEFAULT_SCREEN_DISTANCE = 0.12
 #: Reach margins (m) of the probe cut-off: ``REMAINING_TRAVEL[s]`` bounds how far any point of a collidable robot geom can
 #: still move, within the same env step, from its placement after ``s`` substeps (``geom_xpos`` after ``s`` calls of
-#: ``mj_step``) to the placements the later collision passes of that step use. Measured worst case over random, corner
+#: ``mj_step``) to the placements the later collision passes of that step use. Worst case measured over random, corner
 #: and reversal steps and the probes of visited states of FetchPickAndPlace, FetchPush and FetchRotTable
-#: (``python benchmarks/robot_travel.py``: 0.0843, 0.0529 and 0.0272 m after 1, 10 and 15 substeps), times 1.3 and
-#: rounded up (the contact screen's 0.12 m has the same headroom over its 0.093 m). Keys: the substeps of
-#: :data:`PROBE_CUTOFF_SUBSTEPS`.
-REMAINING_TRAVEL = {5: 0.096, 10: 0.069, 15: 0.036}
-#: Substeps after which a probe that has not touched the object so far is stopped if no robot geom can reach the object
-#: any more within the step.
-PROBE_CUTOFF_SUBSTEPS = (5, 10, 15)
+#: (``python benchmarks/robot_travel.py``, 60 episodes per env: 0.0798, 0.0705, 0.0585, 0.0438, 0.0278 and 0.0112 m after
+#: 3, 6, 9, 12, 15 and 18 substeps), times 1.3 and rounded up to the millimetre (the contact screen's 0.12 m has the same
+#: headroom over its 0.093 m). The keys are the substeps after which a probe is checked.
+REMAINING_TRAVEL = {3: 0.104, 6: 0.092, 9: 0.077, 12: 0.057, 15: 0.037, 18: 0.015}
 #: Extra speed (m/s) allowed to the object on top of its current speed when bounding how far it can move in a step
 #: without the robot (gravity is added separately; the FetchRotTable table moves a block at < 0.45 m/s).
 OBJECT_EXTRA_SPEED = 0.5
@@ -286,11 +282,11 @@ class InfluenceLabelWrapper(gym.Wrapper):
     * *early exit*: the spread can only grow with more probes, so probing stops at the first pair that is more than
       ``tolerance`` apart.
     * *probe cut-off*: each probe after the first (zero) runs its substeps one ``mj_step`` at a time and watches the
-      contact list; after the substeps of :data:`PROBE_CUTOFF_SUBSTEPS`, a probe that has not touched the object yet
-      and whose robot can no longer reach it within the step (the screen's test with :data:`REMAINING_TRAVEL` as
-      margin) is stopped: without a robot–object contact in any collision pass of the step its object position is
-      the no-contact one, which the zero probe already gave (when the zero probe itself touched the object, no probe
-      is cut off). ``probe_cutoff=False`` switches it off.
+      contact list; after substeps 3, 6, ..., 18 (the keys of :data:`REMAINING_TRAVEL`), a probe that has not touched
+      the object yet and whose robot can no longer reach it within the step (the screen's test with
+      :data:`REMAINING_TRAVEL` as margin) is stopped: without a robot–object contact in any collision pass of the
+      step its object position is the no-contact one, which the zero probe already gave (when the zero probe itself
+      touched the object, no probe is cut off). ``probe_cutoff=False`` switches it off.
 
     ``is_contact`` is whether a gripper geom (gripper link or a finger) and the object are in MuJoCo's contact list
     in any of the real step's substeps. The wrapper runs the substeps one ``mj_step`` at a time (bit-identical to
