@@ -142,14 +142,15 @@ def scoring_section(runs: dict[str, dict[str, Any]]) -> list[str]:
 def labels_section(data: dict[str, Any]) -> list[str]:
     lines = ["## Labelling", "", "Target: ≤ 10 ms per labelled step on one core. CPU time of the benchmark thread.", ""]
     lines += [
-        "| env | plain step ms (median) | labelled step ms (median / mean) | without cut-off ms (mean) | "
-        "probe steps per labelled step (without cut-off) | positives | screened |",
-        "|---|---|---|---|---|---|---|",
+        "| env | plain step ms (median) | labelled step ms (median / mean) | mean labelled / plain | "
+        "without cut-off ms (mean) | probe steps per labelled step (without cut-off) | positives | screened |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for env_id, r in data["results"].items():
         lines.append(
             f"| {env_id} | {r['plain_cpu_ms']:.2f} | {r['label_cpu_ms']:.2f} / **{r['label_cpu_mean_ms']:.2f}** | "
-            f"{r['uncut_cpu_mean_ms']:.2f} | {r['probe_substeps_per_step']:.2f} ({r['uncut_substeps_per_step']:.2f}) | "
+            f"{r['label_cpu_mean_ms'] / r['plain_cpu_ms']:.1f}× | {r['uncut_cpu_mean_ms']:.2f} | "
+            f"{r['probe_substeps_per_step']:.2f} ({r['uncut_substeps_per_step']:.2f}) | "
             f"{r['positive_rate']:.2%} | {r['screened']:.1%} |"
         )
     return [*lines, "", f"- {_run_line(data)}", ""]
