@@ -215,6 +215,23 @@ def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:
     return result
 
 
+def host_speed_factors(results: dict[str, Any]) -> dict[str, float]:
+    """Per arm, its seconds per agent update relative to the ``her`` arm's.
+
+    Every arm does the same agent updates (same networks, batch size and buffer layout), so a factor other than 1
+    means the machine itself ran at a different speed while that arm ran (a shared or virtualised host). Dividing an
+    arm's times by its factor puts all arms on the ``her`` arm's clock. Prioritized sampling makes a CAI arm's update
+    a little more expensive, not cheaper, so the correction, if anything, favours HER.
+    """
+    her = results["her"]
+    per_update = her["agent_update_seconds"] / max(her["agent_updates"], 1)
+    factors = {}
+    for arm, r in results.items():
+        arm_per_update = r["agent_update_seconds"] / max(r["agent_updates"], 1)
+        factors[arm] = arm_per_update / per_update if per_update > 0 and arm_per_update > 0 else 1.0
+    return factors
+
+
 def project_full_budget(
     results: dict[str, Any], sizes: Sizes, budget: int, episode_steps: int = 50, buffer_size: int = 500_000
 ) -> dict[str, dict[str, float]]:
@@ -227,22 +244,25 @@ def project_full_budget(
     rescore of the whole buffer (``cai``) or of the newest ``rescore_newest`` episodes with a full rescore every
     ``full_rescore_every`` episodes (``cai-fast``); nothing after the schedule's end.
 
+    Each arm's unit costs are first put on the ``her`` arm's clock (:func:`host_speed_factors`).
+
     :return: per arm, projected seconds (total and split) and the ratio to ``her``.
     """
     her = results["her"]
     per_update = her["agent_update_seconds"] / max(her["agent_updates"], 1)
     n_updates = max(budget - sizes.warmup_episodes, 0) * sizes.gradient_steps
+    speed = host_speed_factors(results)
     schedule = sizes.schedule
     rounds = [i for i in schedule.round_episode_indices(budget) if schedule.n_batches(i) > 0]
     scheduled_so_far = sum(schedule.n_batches(i) for i in schedule.round_episode_indices(her["episodes"]))
     out: dict[str, dict[str, float]] = {}
     for arm, r in results.items():
-        other = r["other_seconds"] / max(r["episodes"], 1) * budget
+        other = r["other_seconds"] / max(r["episodes"], 1) * budget / speed[arm]
         agent = per_update * n_updates
         model_s = rescore_s = 0.0
         if arm != "her":
-            per_batch = r["model_train_seconds"] / max(r["model_minibatches"], 1)
-            per_state = r["rescore_seconds"] / max(r["rescored_transitions"], 1)
+            per_batch = r["model_train_seconds"] / max(r["model_minibatches"], 1) / speed[arm]
+            per_state = r["rescore_seconds"] / max(r["rescored_transitions"], 1) / speed[arm]
             share = r["model_minibatches"] / max(scheduled_so_far, 1) if arm == "cai-fast" else 1.0
             model_s = per_batch * share * sum(schedule.n_batches(i) for i in rounds)
             states = 0
@@ -270,16 +290,31 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, a few episodes (< 30 s)")
     parser.add_argument("--json", type=str, default=None, help="write the results here")
+    parser.add_argument(
+        "--recompute",
+        type=str,
+        default=None,
+        metavar="JSON",
+        help="no training: recompute the ratios and the projection from the measurements stored in JSON (rewritten)",
+    )
     args = parser.parse_args()
 
     th.set_num_threads(1)  # one core per run, deliberately: the paper's runs were one process each
+    results: dict[str, Any] = {}
+    if args.recompute:
+        with open(args.recompute) as file:
+            stored = json.load(file)
+        args.episodes, args.smoke = stored["settings"]["episodes"], stored["settings"]["smoke"]
+        args.batches_scale, args.seed = stored["settings"]["batches_scale"], stored["settings"]["seed"]
+        args.json = args.json or args.recompute
+        results = {arm: stored[arm] for arm in ARMS if arm in stored}
     sizes = smoke_sizes() if args.smoke else full_sizes(args.episodes, args.batches_scale)
-    arms = list(args.arms)
+    arms = list(results) if results else list(args.arms)
     if "her" not in arms:
         arms = ["her", *arms]
-    results: dict[str, Any] = {}
     for arm in arms:
-        results[arm] = run_arm(arm, sizes, args.seed)
+        if arm not in results:
+            results[arm] = run_arm(arm, sizes, args.seed)
         r = results[arm]
         print(
             f"{arm:9s} {r['episodes']:5d} episodes  mean {r['mean_episode_seconds']:.3f} s/ep  "
@@ -288,11 +323,14 @@ def main() -> None:
             flush=True,
         )
     her = results["her"]
+    speed = host_speed_factors(results)
     ratios = {
         arm: {
             "mean": results[arm]["mean_episode_seconds"] / her["mean_episode_seconds"],
             "median": results[arm]["median_episode_seconds"] / her["median_episode_seconds"],
             "cpu": results[arm]["cpu_seconds"] / her["cpu_seconds"],
+            "host_speed_factor": speed[arm],
+            "mean_on_her_clock": results[arm]["mean_episode_seconds"] / speed[arm] / her["mean_episode_seconds"],
         }
         for arm in arms
         if arm != "her"
@@ -300,7 +338,8 @@ def main() -> None:
     for arm, ratio in ratios.items():
         print(
             f"{arm}/her: {ratio['mean']:.2f}x (mean s/episode, incl. model rounds), {ratio['median']:.2f}x (median), "
-            f"{ratio['cpu']:.2f}x (process CPU time)"
+            f"{ratio['cpu']:.2f}x (process CPU time); seconds per agent update {speed[arm]:.2f}x her's, "
+            f"so {ratio['mean_on_her_clock']:.2f}x on her's clock"
         )
     budget = 20_000 if not args.smoke else 40
     projection = project_full_budget(results, sizes, budget)

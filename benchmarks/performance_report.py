@@ -160,13 +160,19 @@ def overhead_section(data: dict[str, Any]) -> list[str]:
     lines = ["## Training overhead", "", "Target: ≤ 1.3× plain DDPG + HER (at equal sample efficiency). One core.", ""]
     lines += [
         "| arm | episodes | mean s / episode | median s / episode | process CPU s | agent updates s | model training s | "
-        "rescoring s | other s | mean ratio | median ratio | CPU ratio |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "rescoring s | other s | mean ratio | median ratio | CPU ratio | s per agent update vs her | "
+        "mean ratio on her's clock |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     ratios = data.get("ratios", {})
     for arm in ["her", *ratios]:
         r, ratio = data[arm], ratios.get(arm)
-        ratio_cells = f"**{ratio['mean']:.2f}×** | {ratio['median']:.2f}× | {ratio['cpu']:.2f}×" if ratio else "1 | 1 | 1"
+        ratio_cells = (
+            f"{ratio['mean']:.2f}× | {ratio['median']:.2f}× | {ratio['cpu']:.2f}× | "
+            f"{ratio.get('host_speed_factor', float('nan')):.2f} | **{ratio.get('mean_on_her_clock', float('nan')):.2f}×**"
+            if ratio
+            else "1 | 1 | 1 | 1 | 1"
+        )
         lines.append(
             f"| {arm} | {r['episodes']} | {r['mean_episode_seconds']:.3f} | {r['median_episode_seconds']:.3f} | "
             f"{r['cpu_seconds']:.0f} | {r['agent_update_seconds']:.0f} | {r['model_train_seconds']:.0f} | "
@@ -177,8 +183,9 @@ def overhead_section(data: dict[str, Any]) -> list[str]:
         lines += [
             "",
             f"Projected over a whole run of {projection['budget_episodes']:,} episodes from the unit costs measured above "
-            "(seconds per agent update, per env episode, per model minibatch, per rescored transition; the schedule's "
-            "rounds and buffer sizes; `project_full_budget` in `bench_overhead.py`):",
+            "(seconds per agent update, per env episode, per model minibatch, per rescored transition, each arm put on "
+            "the her arm's clock by its seconds per agent update; the schedule's rounds and buffer sizes; "
+            "`project_full_budget` in `bench_overhead.py`):",
             "",
             "| arm | hours | agent updates h | model training h | rescoring h | other h | ratio to her |",
             "|---|---|---|---|---|---|---|",

@@ -63,3 +63,26 @@ def test_projection_matches_a_hand_computation() -> None:
     fast_stored = [10, 20, 10]  # episode 1: newest only; episode 3 (4 since the last full): full; episode 5: newest
     expected_fast = 3.0 * 8 + agent + 0.5 * 0.5 * batches + 0.01 * sum(fast_stored)
     assert out["cai-fast"]["total_s"] == pytest.approx(expected_fast)
+
+
+def test_arms_are_put_on_the_baseline_clock() -> None:
+    """An arm whose agent updates ran twice as slow (a slower host) has its other unit costs halved."""
+    bench = _load_benchmark()
+    her = {"episodes": 4, "agent_update_seconds": 9.0, "agent_updates": 9, "other_seconds": 8.0}
+    slow = {
+        "episodes": 4,
+        "agent_update_seconds": 18.0,
+        "agent_updates": 9,
+        "other_seconds": 16.0,
+        "model_train_seconds": 20.0,
+        "model_minibatches": 20,
+        "rescore_seconds": 2.0,
+        "rescored_transitions": 100,
+    }
+    assert bench.host_speed_factors({"her": her, "cai": slow}) == {"her": 1.0, "cai": 2.0}
+    schedule = CAITrainingSchedule(phases=[(0, 10, 0.0)], first_round=2, train_every=2, end=4, batch_size=8)
+    sizes = bench.Sizes(4, 1, 3, (8,), (8,), schedule, 10, 10, 2, 4)
+    out = bench.project_full_budget({"her": her, "cai": slow}, sizes, budget=4, episode_steps=5)
+    agent = 1.0 * (4 - 1) * 3
+    # On her's clock: 2 s per episode, 0.5 s per minibatch, 0.01 s per transition; rounds at episodes 1 and 3.
+    assert out["cai"]["total_s"] == pytest.approx(2.0 * 4 + agent + 0.5 * 20 + 0.01 * (10 + 20))
