@@ -1,8 +1,27 @@
 """Pieces shared by several test modules (importable because pytest puts this folder on ``sys.path``)."""
 
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+#: The repository's ``benchmarks/`` folder (scripts, not a package).
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """Import ``benchmarks/<name>.py`` as module ``name`` (registered in ``sys.modules``, which dataclasses need)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
 
 #: ``--set`` overrides that make a 1D-Slide run take seconds: CAI rounds at episodes 10, 15, 20, ... of 30 minibatches
 #: each; evaluation and checkpoints every 10 episodes.

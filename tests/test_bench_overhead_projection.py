@@ -1,28 +1,13 @@
 """The whole-run projection of benchmarks/bench_overhead.py against a hand computation."""
 
-import importlib.util
-import sys
-from pathlib import Path
-from types import ModuleType
-
 import pytest
+from helpers import load_benchmark
 
 from sb3_cai.schedule import CAITrainingSchedule
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_overhead.py"
-
-
-def _load_benchmark() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_overhead", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_overhead"] = module
-    spec.loader.exec_module(module)
-    return module
-
 
 def test_projection_matches_a_hand_computation() -> None:
-    bench = _load_benchmark()
+    bench = load_benchmark("bench_overhead")
     # Rounds at episodes 1, 3 and 5 (first_round 2, every 2), 10 minibatches each until 4, then 4; schedule ends at 6.
     schedule = CAITrainingSchedule(phases=[(0, 10, 0.0), (4, 4, 0.0)], first_round=2, train_every=2, end=6, batch_size=8)
     sizes = bench.Sizes(
@@ -67,7 +52,7 @@ def test_projection_matches_a_hand_computation() -> None:
 
 def test_arms_are_put_on_the_baseline_clock() -> None:
     """An arm whose agent updates ran twice as slow (a slower host) has its other unit costs halved."""
-    bench = _load_benchmark()
+    bench = load_benchmark("bench_overhead")
     her = {"episodes": 4, "agent_update_seconds": 9.0, "agent_updates": 9, "other_seconds": 8.0}
     slow = {
         "episodes": 4,

@@ -1,29 +1,19 @@
 """benchmarks/schedule_equivalence.py: the priority comparison against closed forms, and a smoke run."""
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
+from helpers import BENCHMARKS, load_benchmark
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "schedule_equivalence.py"
-
-
-def _load_benchmark() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("schedule_equivalence", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["schedule_equivalence"] = module
-    spec.loader.exec_module(module)
-    return module
+SCRIPT = BENCHMARKS / "schedule_equivalence.py"
 
 
 def test_compare_priorities_closed_form() -> None:
-    bench = _load_benchmark()
+    bench = load_benchmark("schedule_equivalence")
     # Rank priorities with alpha 1 over 3 episodes: (1, 1/2, 1/3) / (11/6) = (6, 3, 2) / 11.
     # Reversing the order swaps the first and last probability: TV = (|6 - 2| + |2 - 6|) / 22 = 4/11.
     out = bench.compare_priorities(np.array([3.0, 2.0, 1.0]), np.array([1.0, 2.0, 3.0]), top=1)
