@@ -93,6 +93,64 @@ def launch(
     """
     arm_name, preset, arm_overrides = arm
     name = run_name(env_id, arm_name, seed)
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    lock = runs_dir / f"{name}.lock"
+    holder = claim_run(lock)
+    if holder is not None:
+        # Another runner trains it now; starting it here would wipe its directory if it has no checkpoint yet.
+        print(f"skipping {name}: runner process {holder} is training it ({lock})", flush=True)
+        return 0
+    try:
+        return _launch_claimed(env_id, preset, arm_overrides, name, seed, episodes, runs_dir, overrides, threads)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def claim_run(lock: Path) -> int | None:
+    """Take the lock file of a run (it holds this process's pid).
+
+    :param lock: The lock file's path.
+    :return: ``None`` when this process now holds the lock, else the pid of the live process that holds it (a lock
+        left by a process that no longer runs is taken over).
+    """
+    while True:
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid > 0 and pid != os.getpid() and _process_alive(pid):
+                return pid
+            lock.unlink(missing_ok=True)  # stale (or our own from an earlier call): take it over
+            continue
+        with os.fdopen(fd, "w") as handle:
+            handle.write(str(os.getpid()))
+        return None
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _launch_claimed(
+    env_id: str,
+    preset: str,
+    arm_overrides: list[str],
+    name: str,
+    seed: int,
+    episodes: int,
+    runs_dir: Path,
+    overrides: list[str],
+    threads: int,
+) -> int:
     run_dir = runs_dir / name
     command = [sys.executable, "-m", "sb3_cai", "train", "--no-progress-bar"]
     if (run_dir / "checkpoint" / "state.json").is_file():
@@ -108,7 +166,6 @@ def launch(
         command += ["--log-dir", str(runs_dir), "--run-name", name, "--set", f"torch_threads={threads}"]
         for item in [*overrides, *arm_overrides]:
             command += ["--set", item]
-    runs_dir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     with (runs_dir / f"{name}.log").open("a") as log:
         log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")

@@ -2,11 +2,13 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import yaml
+from helpers import load_benchmark
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sample_efficiency.py"
 
@@ -38,3 +40,27 @@ def test_sample_efficiency_smoke(tmp_path: Path) -> None:
     assert again.returncode == 0, again.stdout + again.stderr
     with (out / "runs" / "OneDSlide-v0_her_s0" / "results.csv").open() as handle:
         assert len(list(csv.DictReader(handle))) == 3
+
+
+def test_a_run_in_progress_is_not_restarted_by_a_second_runner(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    runs = tmp_path / "runs"
+    name = bench.run_name("OneDSlide-v0", "her", 0)
+    run_dir = runs / name
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.yaml").write_text("started, no checkpoint yet\n")  # what a runner would wipe and restart
+    lock = runs / f"{name}.lock"
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(str(other.pid))
+        assert bench.claim_run(lock) == other.pid
+        assert bench.launch("OneDSlide-v0", ("her", "her", []), 0, 5, runs, [], 1) == 0
+        assert (run_dir / "config.yaml").read_text() == "started, no checkpoint yet\n"
+        assert lock.read_text() == str(other.pid)  # the other runner's lock is left alone
+    finally:
+        other.kill()
+        other.wait()
+    # The holder is gone: the lock is stale and is taken over (and then released by this process).
+    assert bench.claim_run(lock) is None
+    assert lock.read_text() == str(os.getpid())
+    lock.unlink()
