@@ -30,7 +30,9 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +85,9 @@ def launch(
 ) -> int:
     """Train (or resume) one run in a subprocess; returns its exit code. Output goes to ``<run>.log``.
 
+    The run is claimed with ``<run>.lock`` first: a run that another live runner holds is skipped (a run started by
+    hand with ``sb3-cai train`` holds no lock and is not protected).
+
     :param env_id: Gymnasium id.
     :param arm: ``(name, preset, overrides of this arm)``; a plain preset is ``(preset, preset, [])``.
     :param seed: Seed.
@@ -95,15 +100,31 @@ def launch(
     name = run_name(env_id, arm_name, seed)
     runs_dir.mkdir(parents=True, exist_ok=True)
     lock = runs_dir / f"{name}.lock"
-    holder = claim_run(lock)
-    if holder is not None:
-        # Another runner trains it now; starting it here would wipe its directory if it has no checkpoint yet.
-        print(f"skipping {name}: runner process {holder} is training it ({lock})", flush=True)
-        return 0
-    try:
-        return _launch_claimed(env_id, preset, arm_overrides, name, seed, episodes, runs_dir, overrides, threads)
-    finally:
-        lock.unlink(missing_ok=True)
+    with _claimed(lock) as holder:
+        if holder is not None:
+            # Another runner trains it now; starting it here would wipe its directory if it has no checkpoint yet.
+            print(f"skipping {name}: runner process {holder} is training it ({lock})", flush=True)
+            return 0
+        run_dir = runs_dir / name
+        command = [sys.executable, "-m", "sb3_cai", "train", "--no-progress-bar"]
+        if (run_dir / "checkpoint" / "state.json").is_file():
+            command += ["--resume", str(run_dir), "--episodes", str(episodes)]
+            state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+            if state["episodes_done"] >= episodes:
+                return 0
+        else:
+            if (run_dir / "config.yaml").exists():  # started but never checkpointed: start again
+                for path in sorted(run_dir.rglob("*"), reverse=True):
+                    path.unlink() if path.is_file() else path.rmdir()
+            command += ["--preset", preset, "--env", env_id, "--seed", str(seed), "--episodes", str(episodes)]
+            command += ["--log-dir", str(runs_dir), "--run-name", name, "--set", f"torch_threads={threads}"]
+            for item in [*overrides, *arm_overrides]:
+                command += ["--set", item]
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+        with (runs_dir / f"{name}.log").open("a") as log:
+            log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
+            log.flush()
+            return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
 
 
 def claim_run(lock: Path) -> int | None:
@@ -131,6 +152,7 @@ def claim_run(lock: Path) -> int | None:
 
 
 def _process_alive(pid: int) -> bool:
+    """Whether a process with this pid exists (signal 0 checks without sending anything)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -140,37 +162,15 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
-def _launch_claimed(
-    env_id: str,
-    preset: str,
-    arm_overrides: list[str],
-    name: str,
-    seed: int,
-    episodes: int,
-    runs_dir: Path,
-    overrides: list[str],
-    threads: int,
-) -> int:
-    run_dir = runs_dir / name
-    command = [sys.executable, "-m", "sb3_cai", "train", "--no-progress-bar"]
-    if (run_dir / "checkpoint" / "state.json").is_file():
-        command += ["--resume", str(run_dir), "--episodes", str(episodes)]
-        state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
-        if state["episodes_done"] >= episodes:
-            return 0
-    else:
-        if (run_dir / "config.yaml").exists():  # started but never checkpointed: start again
-            for path in sorted(run_dir.rglob("*"), reverse=True):
-                path.unlink() if path.is_file() else path.rmdir()
-        command += ["--preset", preset, "--env", env_id, "--seed", str(seed), "--episodes", str(episodes)]
-        command += ["--log-dir", str(runs_dir), "--run-name", name, "--set", f"torch_threads={threads}"]
-        for item in [*overrides, *arm_overrides]:
-            command += ["--set", item]
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    with (runs_dir / f"{name}.log").open("a") as log:
-        log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
-        log.flush()
-        return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
+@contextmanager
+def _claimed(lock: Path) -> Iterator[int | None]:
+    """:func:`claim_run` for the duration of the block; yields its result and releases a lock it took."""
+    holder = claim_run(lock)
+    try:
+        yield holder
+    finally:
+        if holder is None:
+            lock.unlink(missing_ok=True)
 
 
 def episodes_to_reach(rows: list[dict[str, float]], threshold: float) -> float | None:
