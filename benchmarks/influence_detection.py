@@ -6,6 +6,9 @@ One command per environment::
     python benchmarks/influence_detection.py --env OneDSlide-v0 --out results/influence
     python benchmarks/influence_detection.py --env FetchPickAndPlace-v4 --out results/influence
 
+``--noise-on inputs`` makes the observation noise of the robustness models hit the model input only (the target
+stays the clean Δ achieved goal); give it its own ``--cache`` and ``--out``.
+
 Stages (each cached, so an interrupted run resumes; ``--stages`` runs a subset):
 
 * ``data``   -- DDPG+HER agents and labelled episodes (``benchmarks/influence_data.py``).
@@ -94,12 +97,17 @@ def log(message: str) -> None:
 
 
 def transitions(
-    data: dict[str, np.ndarray], goal_index: list[int], noise_std: np.ndarray | None = None, seed: int = 0
+    data: dict[str, np.ndarray],
+    goal_index: list[int],
+    noise_std: np.ndarray | None = None,
+    seed: int = 0,
+    noisy_target: bool = True,
 ) -> dict[str, np.ndarray]:
     """Flatten episodes into model transitions; optionally add fixed Gaussian observation noise first.
 
     The noise (per dimension ``noise_std``) is drawn once for every observation ``s_0 … s_T`` of every episode; the
     noisy achieved goal is the noisy observation's goal dimensions, so input and target see the same noisy states.
+    With ``noisy_target=False`` only the model input is noisy and the target is the clean Δ achieved goal.
 
     :return: ``obs`` (N, obs_dim), ``actions`` (N, act_dim), ``delta_goal`` (N, D) (unscaled), ``label``, ``contact``
         and ``source`` (N,).
@@ -111,7 +119,8 @@ def transitions(
     if noise_std is not None:
         rng = np.random.default_rng(seed)
         obs = obs + rng.normal(size=obs.shape) * noise_std
-        ag = obs[..., goal_index]
+        if noisy_target:
+            ag = obs[..., goal_index]
     n_ep, horizon = data["actions"].shape[:2]
     return {
         "obs": obs[:, :-1].reshape(n_ep * horizon, -1).astype(np.float32),
@@ -308,8 +317,9 @@ def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: Model
         path.with_name(path.stem + "_scores.npz").unlink(missing_ok=True)  # scores of an older state of this model
         path.parent.mkdir(parents=True, exist_ok=True)
         std = obs_std * noise if noise > 0 else None
-        train = transitions(train_raw, plan.goal_obs_index, std, seed=1_000 + seed)
-        val = transitions(val_raw, plan.goal_obs_index, std, seed=2_000 + seed)
+        noisy_target = args.noise_on == "states"
+        train = transitions(train_raw, plan.goal_obs_index, std, seed=1_000 + seed, noisy_target=noisy_target)
+        val = transitions(val_raw, plan.goal_obs_index, std, seed=2_000 + seed, noisy_target=noisy_target)
         log(f"{plan.env_id}: training model noise {noise:.2f} seed {seed} on {len(train['obs'])} transitions")
         history = train_model(plan, settings, train, val, seed, path)
         log(
@@ -617,6 +627,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--noise-seeds", type=int, default=None, help="seeds per noise level (default: as --seeds; 0: no noise models)"
     )
+    parser.add_argument(
+        "--noise-on",
+        choices=("states", "inputs"),
+        default="states",
+        help="observation noise on the states (model input and target, the default) or on the model input only; "
+        "use its own --cache and --out for 'inputs'",
+    )
     parser.add_argument("--max-epochs", type=int, default=None, help="override the epoch cap of Table S1 training")
     parser.add_argument("--shard", default="0/1", help="I/N: train and score only every N-th model from the I-th")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds; writes under <out>/smoke")
@@ -663,6 +680,7 @@ def main(argv: list[str] | None = None) -> int:
         model_settings=asdict(settings),
         seeds=args.seeds,
         noise_seeds=args.noise_seeds,
+        noise_on=args.noise_on,
     )
     run_file.write_text(json.dumps(previous, indent=1, default=str))
     return 0

@@ -55,3 +55,35 @@ def test_example_runs(tmp_path: Path) -> None:
     )
     assert png.is_file()
     assert "CAI (K=64): ROC-AUC" in stdout and "predictive entropy: ROC-AUC" in stdout
+
+
+def test_noise_on_inputs_keeps_the_target_clean() -> None:
+    """``transitions``: state noise moves input and target together; input-only noise leaves the target exact."""
+    import numpy as np
+    from helpers import load_benchmark
+
+    bench = load_benchmark("influence_detection")
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(3, 5, 4))  # 3 episodes, 4 steps + final state, goal = dimensions 1 and 2
+    data = {
+        "obs": obs,
+        "achieved_goal": obs[..., [1, 2]],
+        "actions": rng.uniform(-1, 1, size=(3, 4, 2)),
+        "has_influence": np.zeros((3, 4), dtype=bool),
+        "is_contact": np.zeros((3, 4), dtype=bool),
+        "source": np.zeros(3, dtype=np.int64),
+    }
+    clean_delta = (obs[:, 1:, [1, 2]] - obs[:, :-1, [1, 2]]).reshape(12, 2)
+    std = np.full(4, 0.5)
+    clean = bench.transitions(data, [1, 2])
+    states = bench.transitions(data, [1, 2], std, seed=3)
+    inputs = bench.transitions(data, [1, 2], std, seed=3, noisy_target=False)
+    np.testing.assert_allclose(clean["delta_goal"], clean_delta, rtol=1e-6)
+    np.testing.assert_allclose(inputs["delta_goal"], clean_delta, rtol=1e-6)
+    np.testing.assert_array_equal(inputs["obs"], states["obs"])  # the same noise draw on the inputs
+    assert np.abs(inputs["obs"] - clean["obs"]).mean() > 0.2
+    # With state noise the target is the difference of the noisy goal dimensions of consecutive inputs.
+    noisy_obs = states["obs"].reshape(3, 4, 4)
+    np.testing.assert_allclose(
+        states["delta_goal"].reshape(3, 4, 2)[:, :-1], noisy_obs[:, 1:, [1, 2]] - noisy_obs[:, :-1, [1, 2]], atol=1e-6
+    )
