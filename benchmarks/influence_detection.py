@@ -308,6 +308,7 @@ def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: Model
     val_raw = idata.load_split(args.cache, plan.env_id, "val")
     # Noise scale: each observation dimension's std over the train split (the paper used 10,000 agent episodes).
     obs_std = train_raw["obs"].reshape(-1, train_raw["obs"].shape[-1]).std(axis=0)
+    noisy_target = args.noise_on == "states"
     for noise, seed in my_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
         if not needs_training(
@@ -317,7 +318,6 @@ def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: Model
         path.with_name(path.stem + "_scores.npz").unlink(missing_ok=True)  # scores of an older state of this model
         path.parent.mkdir(parents=True, exist_ok=True)
         std = obs_std * noise if noise > 0 else None
-        noisy_target = args.noise_on == "states"
         train = transitions(train_raw, plan.goal_obs_index, std, seed=1_000 + seed, noisy_target=noisy_target)
         val = transitions(val_raw, plan.goal_obs_index, std, seed=2_000 + seed, noisy_target=noisy_target)
         log(f"{plan.env_id}: training model noise {noise:.2f} seed {seed} on {len(train['obs'])} transitions")

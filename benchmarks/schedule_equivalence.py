@@ -22,32 +22,34 @@ episodes, VecNormalize, model 4 × 256 tanh, target scale 50; ``torch.set_num_th
 
 Usage::
 
-    python benchmarks/schedule_equivalence.py --episodes 500 --json results/performance/schedule_equivalence.json
+    python benchmarks/schedule_equivalence.py --episodes 400 --json results/performance/schedule_equivalence.json
     python benchmarks/schedule_equivalence.py --smoke       # tiny sizes, seconds (used by the tests)
 """
 
 import argparse
 import json
 import platform
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
+from cai_envs import InfluenceLabelWrapper
 from scipy.stats import spearmanr
 from sklearn.metrics import average_precision_score, roc_auc_score
-from stable_baselines3 import DDPG
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.noise import NormalActionNoise
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import CAIModelTrainingCallback, _episode_transitions
 from sb3_cai.influence import buffer_data
 from sb3_cai.priorities import episode_priorities
 from sb3_cai.schedule import CAITrainingSchedule
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_overhead import make_agent, make_env  # a sibling script, not a package
 
 MODELS = ("full", "early", "full-seed1")
 
@@ -159,46 +161,16 @@ def format_round(record: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
-def make_env(seed: int) -> VecNormalize:
-    import gymnasium_robotics
-    from cai_envs import InfluenceLabelWrapper
-
-    gym.register_envs(gymnasium_robotics)
-
-    def make() -> gym.Env:
-        return Monitor(InfluenceLabelWrapper(gym.make("FetchPush-v4")))
-
-    venv = DummyVecEnv([make])
-    venv.seed(seed)
-    return VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=5.0)
-
-
 def run(episodes: int, smoke: bool, seed: int = 0) -> dict[str, Any]:
     """Train the agent and the three models; return the per-round comparison and the settings."""
     if smoke:
         schedule = CAITrainingSchedule(phases=[(0, 60, 0.0), (4, 30, 0.25)], first_round=2, train_every=2, batch_size=64)
-        warmup, gradient_steps, agent_arch, model_arch, validation = 2, 2, [32, 32], (32, 32), (10, 100)
+        warmup, gradient_steps, agent_arch, model_arch, validation = 2, 2, (32, 32), (32, 32), (10, 100)
     else:
         schedule = CAITrainingSchedule.paper()
-        warmup, gradient_steps, agent_arch, model_arch, validation = 200, 20, [256, 256, 256], (256,) * 4, (500, 5_000)
-    env = make_env(seed)
-    model = DDPG(
-        "MultiInputPolicy",
-        env,
-        learning_starts=warmup * 50,
-        batch_size=256,
-        gradient_steps=gradient_steps,
-        train_freq=(1, "episode"),
-        learning_rate=1e-3,
-        gamma=0.98,
-        tau=0.05,
-        action_noise=NormalActionNoise(np.zeros(4), 0.2 * np.ones(4)),
-        replay_buffer_class=CAIHerReplayBuffer,
-        replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
-        policy_kwargs=dict(net_arch=agent_arch),
-        seed=seed,
-        device="cpu",
-    )
+        warmup, gradient_steps, agent_arch, model_arch, validation = 200, 20, (256,) * 3, (256,) * 4, (500, 5_000)
+    env = make_env(seed, wrap=lambda env: Monitor(InfluenceLabelWrapper(env)))
+    model = make_agent(env, CAIHerReplayBuffer, warmup, gradient_steps, agent_arch, seed)
 
     def trainer(model_seed: int, early: bool) -> CAIModelTrainingCallback:
         return CAIModelTrainingCallback(

@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 
 import yaml
-from helpers import load_benchmark
+from helpers import BENCHMARKS, load_benchmark
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sample_efficiency.py"
+SCRIPT = BENCHMARKS / "sample_efficiency.py"
 
 
 def test_sample_efficiency_smoke(tmp_path: Path) -> None:
