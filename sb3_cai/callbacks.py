@@ -28,6 +28,7 @@ from sb3_cai.influence import buffer_data
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer
+from sb3_cai.replay_diagnostics import replay_diagnostics
 from sb3_cai.schedule import CAITrainingSchedule
 
 __all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIModelTrainingCallback"]
@@ -104,6 +105,11 @@ class CAIModelTrainingCallback(BaseCallback):
     :param label_key: info key of a ground-truth "agent has influence in s_t" label for the online ROC-AUC
     :param label_window: how many recent labelled states are kept and scored after each round
     :param log_histograms: record score and priority histograms (TensorBoard only)
+    :param moved_threshold: after each round also log what the replay is made of
+        (:func:`~sb3_cai.replay_diagnostics.replay_diagnostics`): ``replay_goal_moved_share`` (expected share of
+        sampled steps in which the achieved goal moved by at least this much), ``goal_moved_share`` (the same for
+        uniform replay), ``replay_goal_moved_enrichment`` (their ratio) and ``replay_mean_age`` (steps since the
+        sampled transitions' episodes started); ``None`` switches it off
     :param device: torch device of a built model/scorer/trainer (``None``: theirs)
     :param seed: seed of a built scorer and trainer
     :param verbose: 1 prints one line per round
@@ -131,6 +137,7 @@ class CAIModelTrainingCallback(BaseCallback):
         label_key: str = "has_influence",
         label_window: int = 10_000,
         log_histograms: bool = True,
+        moved_threshold: float | None = 1e-3,
         device: str | th.device | None = None,
         seed: int | None = None,
         verbose: int = 0,
@@ -164,6 +171,9 @@ class CAIModelTrainingCallback(BaseCallback):
         self.full_rescore_every = int(full_rescore_every)
         self.label_key = label_key
         self.log_histograms = log_histograms
+        if moved_threshold is not None and not (np.isfinite(moved_threshold) and moved_threshold > 0):
+            raise ValueError(f"moved_threshold must be a finite distance > 0 or None, got {moved_threshold!r}")
+        self.moved_threshold = moved_threshold
         self.device = device
         self.seed = seed
 
@@ -408,6 +418,13 @@ class CAIModelTrainingCallback(BaseCallback):
 
     def _score_metrics(self, buffer: CAIHerReplayBuffer) -> dict[str, float]:
         metrics = {key: float(value) for key, value in buffer.score_stats().items() if np.isfinite(value)}
+        if self.moved_threshold is not None and buffer.n_episodes > 0:
+            replay = replay_diagnostics(buffer, self.moved_threshold, with_scores=False)
+            metrics["goal_moved_share"] = replay.moved_step_share
+            metrics["replay_goal_moved_share"] = replay.replay_moved_step_share
+            if np.isfinite(replay.enrichment):
+                metrics["replay_goal_moved_enrichment"] = replay.enrichment
+            metrics["replay_mean_age"] = replay.replay_mean_age
         if self.log_histograms:
             exclude = ("stdout", "log", "json", "csv")
             scores = np.asarray(buffer.transition_scores)[buffer.ep_length > 0]

@@ -174,6 +174,12 @@ def test_error_without_goal_observation() -> None:
         model.learn(10, callback=CAIModelTrainingCallback())
 
 
+@pytest.mark.parametrize("threshold", [0.0, -1e-3, float("nan"), float("inf")])
+def test_error_on_bad_moved_threshold(threshold: float) -> None:
+    with pytest.raises(ValueError, match="moved_threshold"):
+        CAIModelTrainingCallback(moved_threshold=threshold)
+
+
 def test_error_on_model_env_mismatch() -> None:
     wrong = CAIModel(N_BITS + 1, N_BITS, N_BITS, hidden_sizes=(8,))
     model = make_ddpg(make_vec_env())
@@ -317,6 +323,9 @@ def test_logged_keys_are_finite(tmp_path: Path) -> None:
         "cai/score_p90",
         "cai/score_p99",
         "cai/top1pct_priority_mass",
+        "cai/goal_moved_share",
+        "cai/replay_goal_moved_share",
+        "cai/replay_mean_age",
     }
     for row in rows:
         assert keys <= set(row)

@@ -56,7 +56,11 @@ ROUND_TAGS = {
     "cai/n_scored_transitions",
     "cai/roc_auc",
     "cai/average_precision",
+    "cai/goal_moved_share",
+    "cai/replay_goal_moved_share",
+    "cai/replay_mean_age",
 }
+OPTIONAL_ROUND_TAGS = {"cai/replay_goal_moved_enrichment"}  # logged once the achieved goal has moved at all
 RUNNER_TAGS = {"time/checkpoint_s"}
 HISTOGRAMS = {"cai/score_hist", "cai/priority_hist"}
 
@@ -85,7 +89,8 @@ def test_cai_all_run_has_every_tag(cai_all_events: EventAccumulator) -> None:
     scalars = set(cai_all_events.Tags()["scalars"])
     expected = SB3_TAGS | EVAL_TAGS | EXPLORATION_TAGS | ROUND_TAGS | RUNNER_TAGS
     assert expected <= scalars, sorted(expected - scalars)
-    assert {tag for tag in scalars if tag.startswith("cai/")} <= ROUND_TAGS | EXPLORATION_TAGS  # nothing undocumented
+    allowed = ROUND_TAGS | OPTIONAL_ROUND_TAGS | EXPLORATION_TAGS
+    assert {tag for tag in scalars if tag.startswith("cai/")} <= allowed  # nothing undocumented
     assert set(cai_all_events.Tags()["histograms"]) == HISTOGRAMS
 
 
@@ -94,7 +99,8 @@ def test_values_are_sane(cai_all_events: EventAccumulator) -> None:
         assert np.isfinite(values(cai_all_events, tag)).all(), tag
     for tag in ("rollout/success_rate", "eval/success_rate", "cai/active_action_share", "cai/random_action_share"):
         assert ((values(cai_all_events, tag) >= 0) & (values(cai_all_events, tag) <= 1)).all(), tag
-    for tag in ("cai/roc_auc", "cai/average_precision", "cai/top1pct_priority_mass", "cai/top10_priority_mass"):
+    shares = ("cai/top1pct_priority_mass", "cai/top10_priority_mass", "cai/goal_moved_share", "cai/replay_goal_moved_share")
+    for tag in ("cai/roc_auc", "cai/average_precision", *shares):
         assert ((values(cai_all_events, tag) >= 0) & (values(cai_all_events, tag) <= 1)).all(), tag
     for tag in ("cai/train_seconds", "cai/rescore_seconds", "cai/score_mean", "cai/score_p50", "time/checkpoint_s"):
         assert (values(cai_all_events, tag) >= 0).all(), tag
@@ -139,5 +145,5 @@ def test_her_run_logs_no_model_tags(tmp_path: Path) -> None:
 def test_every_tag_is_documented() -> None:
     page = (REPO / "docs" / "tensorboard.md").read_text()
     documented = set(re.findall(r"`((?:rollout|train|eval|time|cai)/[a-z0-9_]+)`", page))
-    expected = SB3_TAGS | EVAL_TAGS | EXPLORATION_TAGS | ROUND_TAGS | RUNNER_TAGS | HISTOGRAMS
+    expected = SB3_TAGS | EVAL_TAGS | EXPLORATION_TAGS | ROUND_TAGS | OPTIONAL_ROUND_TAGS | RUNNER_TAGS | HISTOGRAMS
     assert expected <= documented, sorted(expected - documented)

@@ -1,0 +1,175 @@
+"""
+What a :class:`~sb3_cai.CAIHerReplayBuffer` replays: how much of the sampling mass lands on steps where the object moved.
+
+The priorities only help if they send the agent's updates to the informative part of its experience. A cheap,
+env-agnostic view of that part: the steps in which the achieved goal (the object, in Fetch) changed by at least a
+threshold. In FetchPush and FetchPickAndPlace the object moves only when the robot moves it (or it is still sliding or
+falling afterwards), so "moved" is a proxy of influence there; in FetchRotTable the table moves it too, which is why
+it is a proxy and not a label. These functions compare the share of moved steps in replayed batches under the buffer's
+episode priorities with the share under uniform replay (SB3's ``HerReplayBuffer``: every stored transition equally
+likely), and correlate the scores with the movement.
+"""
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from stable_baselines3 import HerReplayBuffer
+
+from sb3_cai.buffers import CAIHerReplayBuffer
+
+
+@dataclass(frozen=True)
+class ReplayDiagnostics:
+    """
+    Where the replay of a buffer goes, measured against "the achieved goal moved in this step".
+
+    :param n_episodes: Valid finished episodes (the ones that can be sampled).
+    :param n_transitions: Their transitions.
+    :param moved_threshold: A step counts as moved when ``‖achieved_goal(t+1) − achieved_goal(t)‖ ≥`` this.
+    :param moved_step_share: Share of the transitions that moved (= their share in uniformly replayed batches).
+    :param moved_episode_share: Share of the episodes with at least one moved step.
+    :param replay_moved_step_share: Expected share of moved steps in a batch sampled with the buffer's priorities
+        (episode by priority, then a step uniformly within it); equals ``moved_step_share`` for ``"uniform"``.
+    :param replay_moved_episode_mass: Sampling mass on episodes with at least one moved step.
+    :param enrichment: ``replay_moved_step_share / moved_step_share``: how many times more often than uniform replay
+        the batches hold a moved step (1 for uniform replay; NaN when nothing moved).
+    :param mean_age: Mean age of the transitions in uniformly replayed batches, in environment steps (rows of the
+        buffer written since the transition's episode started).
+    :param replay_mean_age: The same under the buffer's priorities (large: the replay dwells on old episodes).
+    :param top10_mass: Sampling mass of the 10 most likely episodes.
+    :param top10_moved_steps: Mean number of moved steps in those 10 episodes.
+    :param score_moved_spearman: Spearman correlation of episode scores with the episodes' numbers of moved steps
+        (NaN without scores or without variation).
+    :param score_moved_roc_auc: ROC-AUC of the transition scores for telling moved from unmoved steps (NaN without
+        scores or when only one class occurs).
+    """
+
+    n_episodes: int
+    n_transitions: int
+    moved_threshold: float
+    moved_step_share: float
+    moved_episode_share: float
+    replay_moved_step_share: float
+    replay_moved_episode_mass: float
+    enrichment: float
+    mean_age: float
+    replay_mean_age: float
+    top10_mass: float
+    top10_moved_steps: float
+    score_moved_spearman: float
+    score_moved_roc_auc: float
+
+    def as_dict(self) -> dict[str, float]:
+        """:return: The fields as a plain dictionary (JSON-friendly)."""
+        return {key: float(value) for key, value in asdict(self).items()}
+
+
+def moved_steps(buffer: HerReplayBuffer, threshold: float = 1e-3) -> np.ndarray:
+    """
+    Per storage cell, whether the achieved goal moved by at least ``threshold`` from ``observations`` to
+    ``next_observations``.
+
+    :param buffer: A ``HerReplayBuffer`` (or :class:`~sb3_cai.CAIHerReplayBuffer`).
+    :param threshold: Distance in achieved-goal units (metres in Fetch), > 0.
+    :return: Boolean array (buffer_size, n_envs); cells that hold no finished episode's transition are ``False``.
+    """
+    if not isinstance(buffer, HerReplayBuffer):
+        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    if not np.isfinite(threshold) or threshold <= 0:
+        raise ValueError(f"threshold must be a finite distance > 0, got {threshold!r}")
+    change = buffer.next_observations["achieved_goal"] - buffer.observations["achieved_goal"]
+    distance = np.linalg.norm(change.reshape(buffer.buffer_size, buffer.n_envs, -1).astype(np.float64), axis=-1)
+    return (distance >= threshold) & (buffer.ep_length > 0)
+
+
+def episode_sums(values: np.ndarray, start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """
+    Sum of ``values`` over each episode's cells ``start, start + 1, …, start + length − 1`` (modulo the buffer size).
+
+    :param values: Array (buffer_size, n_envs).
+    :param start_rows: First row of each episode.
+    :param env_indices: Column of each episode.
+    :param lengths: Number of transitions of each episode (at most buffer_size).
+    :return: Float array of the episodes' sums.
+    """
+    size = values.shape[0]
+    cumulative = np.zeros((size + 1, values.shape[1]), dtype=np.float64)
+    np.cumsum(values, axis=0, out=cumulative[1:])
+    end = start_rows + lengths
+    inside = cumulative[np.minimum(end, size), env_indices] - cumulative[start_rows, env_indices]
+    wrapped = np.where(end > size, cumulative[np.maximum(end - size, 0), env_indices], 0.0)
+    return inside + wrapped
+
+
+def _finished_episodes(buffer: HerReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Start rows, env columns, lengths and scores (NaN: none) of the valid finished episodes of any HER buffer."""
+    if isinstance(buffer, CAIHerReplayBuffer):
+        table = buffer.episode_scores()
+        return table.start_rows, table.env_indices, table.lengths.astype(np.int64), table.scores
+    rows = np.arange(buffer.buffer_size)[:, None]
+    start_rows, env_indices = np.nonzero((buffer.ep_length > 0) & (buffer.ep_start == rows))
+    lengths = buffer.ep_length[start_rows, env_indices].astype(np.int64)
+    return start_rows, env_indices, lengths, np.full(start_rows.shape[0], np.nan)
+
+
+def _sampling_distribution(buffer: HerReplayBuffer, lengths: np.ndarray) -> np.ndarray:
+    """Probability of each finished episode (order of :func:`_finished_episodes`) to provide a sampled transition."""
+    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
+        return np.asarray(buffer.episode_priorities(), dtype=np.float64)
+    # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
+    return lengths / lengths.sum()
+
+
+def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, with_scores: bool = True) -> ReplayDiagnostics:
+    """
+    Measure how the buffer's sampling distribution relates to the steps in which the achieved goal moved.
+
+    :param buffer: A :class:`~sb3_cai.CAIHerReplayBuffer` (its scores and priorities are read, nothing is changed) or
+        a plain ``HerReplayBuffer`` (uniform replay, no scores: the baseline's figures).
+    :param moved_threshold: See :func:`moved_steps`.
+    :param with_scores: Also correlate the scores with the movement (Spearman, ROC-AUC); ``False`` leaves both NaN
+        and keeps the call cheap enough to log after every model-training round.
+    :return: The figures, see :class:`ReplayDiagnostics`.
+    """
+    moved = moved_steps(buffer, moved_threshold)
+    start_rows, env_indices, lengths, scores = _finished_episodes(buffer)
+    if start_rows.shape[0] == 0:
+        raise ValueError("The buffer holds no finished episode to diagnose")
+    moved_counts = episode_sums(moved, start_rows, env_indices, lengths)
+    n_transitions = int(lengths.sum())
+    moved_share = float(moved_counts.sum() / n_transitions)
+    priorities = _sampling_distribution(buffer, lengths)
+    replay_share = float(np.sum(priorities * moved_counts / lengths))
+    ages = (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1  # rows written since each episode started (itself included)
+    uniform = lengths / n_transitions
+    top = np.argsort(-priorities, kind="stable")[:10]
+    scored = ~np.isnan(scores)
+    spearman = auc = float("nan")
+    if with_scores and scored.sum() > 1 and np.ptp(scores[scored]) > 0 and np.ptp(moved_counts[scored]) > 0:
+        from scipy import stats
+
+        spearman = float(stats.spearmanr(scores[scored], moved_counts[scored]).statistic)
+    if with_scores and isinstance(buffer, CAIHerReplayBuffer):
+        from sklearn.metrics import roc_auc_score
+
+        transition_scores = np.asarray(buffer.transition_scores)
+        has_score = (buffer.ep_length > 0) & ~np.isnan(transition_scores)
+        labels = moved[has_score]
+        if labels.any() and not labels.all():
+            auc = float(roc_auc_score(labels, transition_scores[has_score]))
+    return ReplayDiagnostics(
+        n_episodes=int(start_rows.shape[0]),
+        n_transitions=n_transitions,
+        moved_threshold=float(moved_threshold),
+        moved_step_share=moved_share,
+        moved_episode_share=float(np.mean(moved_counts > 0)),
+        replay_moved_step_share=replay_share,
+        replay_moved_episode_mass=float(priorities[moved_counts > 0].sum()),
+        enrichment=replay_share / moved_share if moved_share > 0 else float("nan"),
+        mean_age=float(np.sum(uniform * ages)),
+        replay_mean_age=float(np.sum(priorities * ages)),
+        top10_mass=float(priorities[top].sum()),
+        top10_moved_steps=float(moved_counts[top].mean()),
+        score_moved_spearman=spearman,
+        score_moved_roc_auc=auc,
+    )

@@ -1,0 +1,184 @@
+"""Tests of sb3_cai.replay_diagnostics and benchmarks/replay_diagnostics.py against brute force and sampled batches."""
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from helpers import load_benchmark
+from scipy import stats
+from stable_baselines3 import HerReplayBuffer
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.save_util import save_to_pkl
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_cai import CAIHerReplayBuffer
+from sb3_cai.replay_diagnostics import episode_sums, moved_steps, replay_diagnostics
+
+LENGTH = 5  # steps per synthetic episode
+STEP = 0.01  # how far the object moves in a moved step
+
+
+class SlideGoalEnv(gym.Env):
+    """Spaces and compute_reward only: observation = [episode_id, t], achieved_goal = the object's position."""
+
+    observation_space = spaces.Dict(
+        {
+            "observation": spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32),
+            "achieved_goal": spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float32),
+            "desired_goal": spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float32),
+        }
+    )
+    action_space = spaces.Box(-1, 1, shape=(1,), dtype=np.float32)
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, _info: Any) -> np.ndarray:
+        return -(np.abs(np.asarray(achieved_goal) - np.asarray(desired_goal))[..., 0] > 0.05).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:  # pragma: no cover
+        return self.observation_space.sample(), {}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:  # pragma: no cover
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def filled_buffer(moved_counts: list[int], buffer_size: int = 400, cls: type = CAIHerReplayBuffer, **kwargs: Any) -> Any:
+    """One env; episode k moves the object in its first ``moved_counts[k]`` steps; scored by a table if CAI."""
+    venv = DummyVecEnv([SlideGoalEnv])
+    buffer = cls(buffer_size, SlideGoalEnv.observation_space, SlideGoalEnv.action_space, venv, **kwargs)
+    for episode, n_moved in enumerate(moved_counts):
+        position = 0.0
+        for t in range(LENGTH):
+            next_position = position + (STEP if t < n_moved else 0.0)
+            obs = {
+                "observation": np.array([[episode, t]], dtype=np.float32),
+                "achieved_goal": np.array([[position]], dtype=np.float32),
+                "desired_goal": np.array([[1.0]], dtype=np.float32),
+            }
+            next_obs = {
+                "observation": np.array([[episode, t + 1]], dtype=np.float32),
+                "achieved_goal": np.array([[next_position]], dtype=np.float32),
+                "desired_goal": obs["desired_goal"].copy(),
+            }
+            reward = SlideGoalEnv().compute_reward(next_obs["achieved_goal"], next_obs["desired_goal"], None)
+            done = np.array([t == LENGTH - 1])
+            buffer.add(obs, next_obs, np.zeros((1, 1), dtype=np.float32), reward, done, [{}])
+            position = next_position
+    return buffer
+
+
+def test_episode_sums_match_a_loop_with_wrap_around() -> None:
+    rng = np.random.default_rng(0)
+    values = rng.random((17, 3))
+    starts, envs, lengths = rng.integers(0, 17, 40), rng.integers(0, 3, 40), rng.integers(1, 18, 40)
+    expected = [sum(values[(s + i) % 17, e] for i in range(n)) for s, e, n in zip(starts, envs, lengths, strict=True)]
+    np.testing.assert_allclose(episode_sums(values, starts, envs, lengths), expected, rtol=1e-12)
+
+
+def test_rank_priorities_against_closed_form_and_sampled_batches() -> None:
+    moved_counts = [0, 0, 5, 1, 0, 3, 0, 0, 2, 0]
+    buffer = filled_buffer(moved_counts, prioritization="rank", alpha=1.0, score_fn=lambda obs: obs[:, 0] % 3)
+    scores = np.array([LENGTH * (k % 3) for k in range(len(moved_counts))], dtype=np.float64)
+    ranks = stats.rankdata(-scores, method="average")
+    p = (1.0 / ranks) / np.sum(1.0 / ranks)
+    counts = np.array(moved_counts, dtype=np.float64)
+    figures = replay_diagnostics(buffer, moved_threshold=STEP / 2)
+
+    assert figures.n_episodes == 10 and figures.n_transitions == 50
+    assert figures.moved_step_share == pytest.approx(counts.sum() / 50)
+    assert figures.moved_episode_share == pytest.approx(0.4)
+    assert figures.replay_moved_step_share == pytest.approx(np.sum(p * counts / LENGTH))
+    assert figures.replay_moved_episode_mass == pytest.approx(p[counts > 0].sum())
+    assert figures.enrichment == pytest.approx(np.sum(p * counts / LENGTH) / (counts.sum() / 50))
+    assert figures.top10_mass == pytest.approx(1.0)
+    assert figures.score_moved_spearman == pytest.approx(stats.spearmanr(scores, counts).statistic)
+    # Ages: episode k started 50 - 5k rows before the write pointer.
+    ages = 50 - LENGTH * np.arange(10)
+    assert figures.mean_age == pytest.approx(ages.mean())
+    assert figures.replay_mean_age == pytest.approx(np.sum(p * ages))
+
+    # The prediction holds for the batches the buffer really samples (HER relabels goals, not achieved goals).
+    moved_in_batches = []
+    for _ in range(200):
+        batch = buffer.sample(256)
+        change = (batch.next_observations["achieved_goal"] - batch.observations["achieved_goal"]).abs()[:, 0]
+        moved_in_batches.append((change.numpy() >= STEP / 2).mean())
+    observed = float(np.mean(moved_in_batches))
+    standard_error = np.sqrt(figures.replay_moved_step_share * (1 - figures.replay_moved_step_share) / (200 * 256))
+    assert abs(observed - figures.replay_moved_step_share) < 4 * standard_error
+
+
+@pytest.mark.parametrize("cls, kwargs", [(CAIHerReplayBuffer, {"prioritization": "uniform"}), (HerReplayBuffer, {})])
+def test_uniform_replay_has_no_enrichment(cls: type, kwargs: dict) -> None:
+    buffer = filled_buffer([0, 4, 0, 0, 1, 2], cls=cls, **kwargs)
+    figures = replay_diagnostics(buffer)
+    assert figures.moved_step_share == pytest.approx(7 / 30)
+    assert figures.replay_moved_step_share == pytest.approx(7 / 30)
+    assert figures.enrichment == pytest.approx(1.0)
+    assert figures.replay_mean_age == pytest.approx(figures.mean_age)
+    assert np.isnan(figures.score_moved_roc_auc) and np.isnan(figures.score_moved_spearman)
+
+
+def test_wrap_around_counts_only_surviving_episodes() -> None:
+    # 23 episodes of 5 steps in 52 cells: the last 10 episodes survive (the 11th-newest is partly overwritten).
+    moved_counts = [k % 6 for k in range(23)]
+    buffer = filled_buffer(moved_counts, buffer_size=52, prioritization="rank", score_fn=lambda obs: obs[:, 0])
+    figures = replay_diagnostics(buffer, moved_threshold=STEP / 2)
+    survivors = np.array(moved_counts[-10:], dtype=np.float64)
+    assert figures.n_episodes == 10
+    assert figures.moved_step_share == pytest.approx(survivors.sum() / 50)
+    # The 10 newest episodes score highest → rank 1 is the newest; every surviving episode is in the top 10.
+    assert figures.top10_mass == pytest.approx(1.0)
+    assert 0 < figures.mean_age <= 52
+
+
+def test_scores_that_equal_the_movement_separate_it_perfectly() -> None:
+    def moved_score(obs: np.ndarray) -> np.ndarray:  # the episode's step t moved iff t < moved_counts[episode]
+        return (obs[:, 1] < np.array(moved)[obs[:, 0].astype(int)]).astype(np.float64)
+
+    moved = [0, 2, 5, 0, 1]
+    figures = replay_diagnostics(filled_buffer(moved, prioritization="rank", score_fn=moved_score), STEP / 2)
+    assert figures.score_moved_roc_auc == pytest.approx(1.0)
+    assert figures.score_moved_spearman == pytest.approx(1.0)
+
+
+def test_bad_input_errors() -> None:
+    buffer = filled_buffer([1, 0])
+    with pytest.raises(ValueError, match="threshold"):
+        moved_steps(buffer, 0.0)
+    with pytest.raises(ValueError, match="threshold"):
+        replay_diagnostics(buffer, float("nan"))
+    plain = ReplayBuffer(10, spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,)))
+    with pytest.raises(TypeError, match="HerReplayBuffer"):
+        moved_steps(plain)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="no finished episode"):
+        replay_diagnostics(filled_buffer([]))
+
+
+def test_script_writes_table_json_and_plot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
+    script = load_benchmark("replay_diagnostics")
+    buffers = {
+        "Env_cai_s0": filled_buffer([0, 3, 1, 0], prioritization="rank", score_fn=lambda o: o[:, 1]),
+        "Env_her_s0": filled_buffer([0, 3, 1, 0], cls=HerReplayBuffer),
+    }
+    for name, buffer in buffers.items():
+        (tmp_path / name / "checkpoint").mkdir(parents=True)
+        save_to_pkl(tmp_path / name / "checkpoint" / "replay_buffer.pkl", buffer)
+        (tmp_path / name / "checkpoint" / "state.json").write_text(json.dumps({"episodes_done": 4}))
+    (tmp_path / "no_checkpoint").mkdir()
+    out_json, out_png = tmp_path / "out.json", tmp_path / "out.png"
+    argv = ["replay_diagnostics.py", *[str(p) for p in sorted(tmp_path.iterdir())], "--json", str(out_json)]
+    monkeypatch.setattr(sys, "argv", [*argv, "--plot", str(out_png), "--moved-threshold", str(STEP / 2)])
+    script.main()
+    written = json.loads(out_json.read_text())
+    assert sorted(written) == ["Env_cai_s0", "Env_her_s0"]
+    for name, buffer in buffers.items():
+        expected = replay_diagnostics(buffer, STEP / 2).as_dict()
+        assert written[name]["episodes_done"] == 4
+        for key, value in expected.items():
+            assert written[name][key] == pytest.approx(value, nan_ok=True), key
+    assert out_png.stat().st_size > 1000
+    assert "| Env_her_s0 | 4 | 0.200 | 0.200 | 1.0× |" in capsys.readouterr().out
