@@ -92,6 +92,10 @@ BASE_CONFIG: Config = {
         "schedule_end": 10_200,
         "recent_episodes": 100,
         "early_stopping": False,
+        "validation_every": 1_000,
+        "validation_size": 5_000,
+        "patience": 2,
+        "min_delta": 0.01,
         "rescore_newest_only": None,
     },
     "eval": {
@@ -189,6 +193,10 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
         "n_actions": cai["n_actions"],
         "learning_rate": cai["model_lr"],
         "early_stopping": cai["early_stopping"],
+        "validation_every": cai["validation_every"],
+        "validation_size": cai["validation_size"],
+        "patience": cai["patience"],
+        "min_delta": cai["min_delta"],
         "rescore_newest_only": cai["rescore_newest_only"],
     }
 
@@ -285,6 +293,10 @@ def validate_config(config: Config) -> None:
         ("cai.first_round", config["cai"]["first_round"] >= 1),
         ("cai.schedule_end", config["cai"]["schedule_end"] is None or config["cai"]["schedule_end"] >= 0),
         ("cai.recent_episodes", config["cai"]["recent_episodes"] >= 1),
+        ("cai.validation_every", config["cai"]["validation_every"] >= 1),
+        ("cai.validation_size", config["cai"]["validation_size"] >= 1),
+        ("cai.patience", config["cai"]["patience"] >= 1),
+        ("cai.min_delta", config["cai"]["min_delta"] >= 0),
         ("eval.every_episodes", config["eval"]["every_episodes"] >= 1),
         ("eval.n_episodes", config["eval"]["n_episodes"] >= 0),
         ("checkpoint.every_episodes", config["checkpoint"]["every_episodes"] >= 1),

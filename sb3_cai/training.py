@@ -31,9 +31,15 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
-from sb3_cai.config import Config, ConfigError, RunError, load_yaml, save_yaml
+from sb3_cai.config import Config, ConfigError, RunError, deep_update, load_yaml, save_yaml
 from sb3_cai.evaluation import EpisodeEvalCallback
-from sb3_cai.presets import bonus_wrapper_kwargs, exploration_callback_kwargs, training_callback_kwargs, uses_cai_model
+from sb3_cai.presets import (
+    BASE_CONFIG,
+    bonus_wrapper_kwargs,
+    exploration_callback_kwargs,
+    training_callback_kwargs,
+    uses_cai_model,
+)
 
 CONFIG_FILE = "config.yaml"
 RESULTS_FILE = "results.csv"
@@ -331,7 +337,8 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
     checkpoint = run_dir / CHECKPOINT_DIR
     if not (run_dir / CONFIG_FILE).is_file():
         raise RunError(f"{str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
-    config = load_yaml(run_dir / CONFIG_FILE)
+    # Keys added to sb3-cai after the run was saved take their defaults (the saved values are kept as they are).
+    config = deep_update(BASE_CONFIG, load_yaml(run_dir / CONFIG_FILE), strict=False)
     if episodes is not None:
         config["episodes"] = episodes
     config["progress_bar"] = progress_bar

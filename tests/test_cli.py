@@ -237,6 +237,8 @@ def _has_wrapper(env: Any, wrapper: type) -> bool:
         (["--set", "cai.schedule=[[5, 30, 0.0]]"], "cai.schedule"),
         (["--set", "cai.rescore_newest_only=many"], "cai.rescore_newest_only"),
         (["--set", "cai.activation=sigmoidish"], "cai.activation"),
+        (["--set", "cai.validation_every=0"], "cai.validation_every=0 is out of range"),
+        (["--set", "cai.min_delta=-0.5"], "cai.min_delta=-0.5 is out of range"),
         (["--set", "noequals"], "noequals"),
     ],
 )
@@ -371,6 +373,31 @@ def test_missing_or_corrupt_checkpoint(
 def test_resume_of_a_folder_that_is_no_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run_cli(["train", "--resume", str(tmp_path / "nothing")], capsys)
     assert code == 2 and "is not a run directory" in err
+
+
+def test_resume_of_a_run_saved_before_new_keys(
+    trained_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A config.yaml written by an older sb3-cai lacks keys added since: they take their defaults, the rest is kept."""
+    run_dir = copy_run(trained_run, tmp_path)
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    for key in ("validation_every", "validation_size", "patience", "min_delta"):
+        del saved["cai"][key]
+    saved["cai"]["n_actions"] = 6  # a saved value that differs from the default must survive
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(saved))
+    seen: dict[str, Any] = {}
+    original_learn = training._learn
+
+    def spy(config: Any, run_dir_: Path, agent: Any, training_callback: Any, exploration: Any, **kwargs: Any) -> None:
+        seen.update(config=config, callback=training_callback)
+        original_learn(config, run_dir_, agent, training_callback, exploration, **kwargs)
+
+    monkeypatch.setattr(training, "_learn", spy)
+    code, _, err = run_cli(["train", "--resume", str(run_dir), "--episodes", "25", "--no-progress-bar"], capsys)
+    assert code == 0, err
+    assert seen["config"]["cai"]["validation_every"] == 1_000 and seen["config"]["cai"]["patience"] == 2
+    assert seen["callback"].validation_every == 1_000 and seen["callback"].n_actions == 6
+    assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 25
 
 
 def _nan_equal(a: np.ndarray, b: np.ndarray) -> bool:
