@@ -38,6 +38,41 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
     return [{key: int(row[key]) if key == "episode" else float(row[key]) for key in RESULT_FIELDS} for row in rows]
 
 
+def drop_results_after(path: str | Path, episode: int, dropped_name: str = "results_dropped.csv") -> int:
+    """Move the evaluation rows of episodes after ``episode`` out of a results CSV (and its JSON twin).
+
+    A run stopped between two checkpoints has evaluations of a trajectory that resuming from the last checkpoint
+    replays anew; left in place they would appear twice, from two different agents. They are appended to
+    ``dropped_name`` beside the file (with the same columns), so nothing is lost.
+
+    :param path: The ``results.csv`` file, or a run directory that holds one.
+    :param episode: The checkpoint's episode count; rows with a larger ``episode`` are moved.
+    :param dropped_name: File name, in the same folder, that receives the moved rows.
+    :return: The number of rows moved.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.csv"
+    rows = read_results(path)
+    kept = [row for row in rows if row["episode"] <= episode]
+    dropped = [row for row in rows if row["episode"] > episode]
+    if not dropped:
+        return 0
+    dropped_path = path.with_name(dropped_name)
+    new_file = not dropped_path.exists()
+    with dropped_path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
+        if new_file:
+            writer.writeheader()
+        writer.writerows(dropped)
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
+        writer.writeheader()
+        writer.writerows(kept)
+    path.with_suffix(".json").write_text(json.dumps(kept, indent=1))
+    return len(dropped)
+
+
 def evaluate_final_success(model: BaseAlgorithm, env: VecEnv, n_episodes: int) -> tuple[float, float]:
     """Run ``n_episodes`` deterministic episodes; return (final-step success rate, mean extrinsic return).
 

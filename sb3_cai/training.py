@@ -7,6 +7,7 @@ A run directory holds::
 
     config.yaml           the effective configuration (preset + env settings + overrides)
     results.csv / .json   evaluation rows: episode, timesteps, success_rate, mean_return, wall_time_s
+    results_dropped.csv   (after a resume) rows evaluated after the last checkpoint of an interrupted run
     tb/                   TensorBoard event files (SB3's rollout/, train/, eval/ and sb3-cai's cai/ tags)
     checkpoint/           model.zip, vecnormalize.pkl, cai_model.pt, replay_buffer.pkl, state.json
 """
@@ -32,7 +33,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 from sb3_cai.config import Config, ConfigError, RunError, deep_update, load_yaml, save_yaml
-from sb3_cai.evaluation import EpisodeEvalCallback
+from sb3_cai.evaluation import EpisodeEvalCallback, drop_results_after
 from sb3_cai.presets import (
     BASE_CONFIG,
     bonus_wrapper_kwargs,
@@ -350,6 +351,10 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
         episodes_done = int(state["episodes_done"])
     except (ValueError, KeyError, TypeError) as error:
         raise RunError(f"Corrupt checkpoint state {str(checkpoint / STATE_FILE)!r}: {error}") from error
+    # Evaluations made after the checkpoint belong to a trajectory that is about to be replayed anew.
+    moved = drop_results_after(run_dir / RESULTS_FILE, episodes_done) if config["episodes"] > episodes_done else 0
+    if moved and verbose:
+        print(f"moved {moved} evaluation row(s) after the checkpoint's episode {episodes_done} to results_dropped.csv")
     th.set_num_threads(config["torch_threads"])
     env = make_vec_env(config)
     if isinstance(env, VecNormalize):

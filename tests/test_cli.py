@@ -32,6 +32,7 @@ from sb3_cai import cli, training
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
 from sb3_cai.config import parse_overrides
+from sb3_cai.evaluation import RESULT_FIELDS, read_results
 from sb3_cai.influence import CAIModel
 from sb3_cai.presets import PRESETS, make_config, training_callback_kwargs
 from sb3_cai.wrappers import CAIBonusWrapper
@@ -398,6 +399,26 @@ def test_resume_of_a_run_saved_before_new_keys(
     assert seen["config"]["cai"]["validation_every"] == 1_000 and seen["config"]["cai"]["patience"] == 2
     assert seen["callback"].validation_every == 1_000 and seen["callback"].n_actions == 6
     assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 25
+
+
+def test_resume_after_an_interruption_keeps_one_row_per_evaluation(
+    trained_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Rows evaluated after the checkpoint (the run was killed before its next one) move aside; none appear twice."""
+    run_dir = copy_run(trained_run, tmp_path)
+    before = read_results(run_dir)
+    assert [row["episode"] for row in before] == [10, 20]
+    stale = {"episode": 30, "timesteps": 900.0, "success_rate": 0.123, "mean_return": -7.0, "wall_time_s": 99.0}
+    with (run_dir / "results.csv").open("a") as handle:  # as if episode 30 was evaluated, then the run was killed
+        handle.write(",".join(str(stale[key]) for key in RESULT_FIELDS) + "\n")
+    code, out, err = run_cli(["train", "--resume", str(run_dir), "--episodes", "30", "--no-progress-bar"], capsys)
+    assert code == 0, err
+    assert "moved 1 evaluation row(s)" in out
+    after = read_results(run_dir)
+    assert [row["episode"] for row in after] == [10, 20, 30]
+    assert after[:2] == before and after[2]["success_rate"] != stale["success_rate"]
+    assert json.loads((run_dir / "results.json").read_text()) == after
+    assert read_results(run_dir / "results_dropped.csv") == [stale]
 
 
 def _nan_equal(a: np.ndarray, b: np.ndarray) -> bool:
