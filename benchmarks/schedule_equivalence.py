@@ -42,8 +42,8 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_cai.buffers import CAIHerReplayBuffer
-from sb3_cai.callbacks import CAIModelTrainingCallback, _episode_transitions
+from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
+from sb3_cai.callbacks import CAIModelTrainingCallback
 from sb3_cai.influence import buffer_data
 from sb3_cai.priorities import episode_priorities
 from sb3_cai.schedule import CAITrainingSchedule
@@ -110,7 +110,7 @@ class Comparison(BaseCallback):
             return
         buffer = full.buffer
         table = buffer.episode_scores()
-        rows, envs = _episode_transitions(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
+        rows, envs = episode_cells(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
         obs = buffer_data.gather_transitions(buffer, rows, envs)[0]
         labels = np.asarray(self.recorder.labels, dtype=bool)[rows]
         starts = np.cumsum(table.lengths) - table.lengths

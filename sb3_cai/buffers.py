@@ -37,6 +37,24 @@ SCORE_INFO_KEY = "cai_score"
 _REQUIRED_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
+def episode_cells(
+    start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray, buffer_size: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Storage ``(rows, envs)`` of every transition of the given episodes, episode after episode, in time order.
+
+    :param start_rows: First row of each episode.
+    :param env_indices: Column (environment index) of each episode.
+    :param lengths: Number of transitions of each episode; an episode may wrap around the end of the storage.
+    :param buffer_size: Rows of the storage.
+    :return: Row and column index arrays of length ``sum(lengths)``.
+    """
+    lengths = np.asarray(lengths, dtype=np.int64)
+    offsets = np.arange(int(lengths.sum()), dtype=np.int64) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    rows = (np.repeat(np.asarray(start_rows, dtype=np.int64), lengths) + offsets) % buffer_size
+    return rows, np.repeat(np.asarray(env_indices, dtype=np.int64), lengths)
+
+
 class EpisodeScores(NamedTuple):
     """
     The valid finished episodes of a :class:`CAIHerReplayBuffer`, oldest first.
@@ -275,11 +293,8 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         total = int(lengths.sum())
         if total == 0:
             return 0
-        # Cells of all episodes, episode after episode: row = (start + offset) % buffer_size.
+        rows, cols = episode_cells(starts, envs, lengths, self.buffer_size)
         seg_begin = np.cumsum(lengths) - lengths
-        offsets = np.arange(total, dtype=np.int64) - np.repeat(seg_begin, lengths)
-        rows = (np.repeat(starts, lengths) + offsets) % self.buffer_size
-        cols = np.repeat(envs, lengths)
         scores = self._call_score_fn(score_fn, self.observations["observation"][rows, cols])
         self._transition_scores[rows, cols] = scores
         # Sums with reduceat over each episode's own values only: equal episodes get bit-equal scores (exact ties).

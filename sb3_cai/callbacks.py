@@ -22,7 +22,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
 from sb3_cai.exploration import SampleActionHook
 from sb3_cai.influence import buffer_data
 from sb3_cai.influence.model import CAIModel
@@ -363,7 +363,7 @@ class CAIModelTrainingCallback(BaseCallback):
         if held_out.all() or not held_out.any():
             held_out = np.zeros_like(held_out)
             held_out[-1] = len(held_out) > 1  # fall back to the newest episode when the rule selects none / all
-        rows, envs = _episode_transitions(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
+        rows, envs = episode_cells(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
         episode_of = np.repeat(np.arange(len(table.lengths)), table.lengths)
         obs, actions, delta = buffer_data.gather_transitions(buffer, rows, envs)
         val_mask = held_out[episode_of]
@@ -508,16 +508,6 @@ class CAIModelTrainingCallback(BaseCallback):
         self.rescore_seconds = float(counters["rescore_seconds"])
         self._episodes_at_last_check = self.n_episodes
         return self
-
-
-def _episode_transitions(
-    start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray, buffer_size: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Storage ``(rows, envs)`` of every transition of the given episodes, episode after episode, in time order."""
-    lengths = np.asarray(lengths, dtype=np.int64)
-    offsets = np.arange(int(lengths.sum()), dtype=np.int64) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    rows = (np.repeat(np.asarray(start_rows, dtype=np.int64), lengths) + offsets) % buffer_size
-    return rows, np.repeat(np.asarray(env_indices, dtype=np.int64), lengths)
 
 
 class ActiveExplorationCallback(BaseCallback):

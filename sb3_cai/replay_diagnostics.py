@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from stable_baselines3 import HerReplayBuffer
 
-from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
 
 
 @dataclass(frozen=True)
@@ -89,16 +89,14 @@ def episode_sums(values: np.ndarray, start_rows: np.ndarray, env_indices: np.nda
     :param values: Array (buffer_size, n_envs).
     :param start_rows: First row of each episode.
     :param env_indices: Column of each episode.
-    :param lengths: Number of transitions of each episode (at most buffer_size).
+    :param lengths: Number of transitions of each episode, each >= 1 (at most buffer_size).
     :return: Float array of the episodes' sums.
     """
-    size = values.shape[0]
-    cumulative = np.zeros((size + 1, values.shape[1]), dtype=np.float64)
-    np.cumsum(values, axis=0, out=cumulative[1:])
-    end = start_rows + lengths
-    inside = cumulative[np.minimum(end, size), env_indices] - cumulative[start_rows, env_indices]
-    wrapped = np.where(end > size, cumulative[np.maximum(end - size, 0), env_indices], 0.0)
-    return inside + wrapped
+    lengths = np.asarray(lengths, dtype=np.int64)
+    if lengths.size == 0:
+        return np.zeros(0, dtype=np.float64)
+    rows, cols = episode_cells(start_rows, env_indices, lengths, values.shape[0])
+    return np.add.reduceat(values[rows, cols].astype(np.float64), np.cumsum(lengths) - lengths)
 
 
 def _finished_episodes(buffer: HerReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -110,14 +108,6 @@ def _finished_episodes(buffer: HerReplayBuffer) -> tuple[np.ndarray, np.ndarray,
     start_rows, env_indices = np.nonzero((buffer.ep_length > 0) & (buffer.ep_start == rows))
     lengths = buffer.ep_length[start_rows, env_indices].astype(np.int64)
     return start_rows, env_indices, lengths, np.full(start_rows.shape[0], np.nan)
-
-
-def _sampling_distribution(buffer: HerReplayBuffer, lengths: np.ndarray) -> np.ndarray:
-    """Probability of each finished episode (order of :func:`_finished_episodes`) to provide a sampled transition."""
-    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
-        return np.asarray(buffer.episode_priorities(), dtype=np.float64)
-    # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
-    return lengths / lengths.sum()
 
 
 def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, with_scores: bool = True) -> ReplayDiagnostics:
@@ -138,10 +128,13 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
     moved_counts = episode_sums(moved, start_rows, env_indices, lengths)
     n_transitions = int(lengths.sum())
     moved_share = float(moved_counts.sum() / n_transitions)
-    priorities = _sampling_distribution(buffer, lengths)
+    # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
+    uniform = lengths / n_transitions
+    priorities = uniform
+    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
+        priorities = np.asarray(buffer.episode_priorities(), dtype=np.float64)
     replay_share = float(np.sum(priorities * moved_counts / lengths))
     ages = (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1  # rows written since each episode started (itself included)
-    uniform = lengths / n_transitions
     top = np.argsort(-priorities, kind="stable")[:10]
     scored = ~np.isnan(scores)
     spearman = auc = float("nan")
