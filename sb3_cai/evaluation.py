@@ -22,15 +22,29 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_nor
 RESULT_FIELDS = ("episode", "timesteps", "success_rate", "mean_return", "wall_time_s")
 
 
+def _results_file(path: str | Path) -> Path:
+    """The ``results.csv`` file itself, or the one inside a run directory."""
+    path = Path(path)
+    return path / "results.csv" if path.is_dir() else path
+
+
+def _write_rows(path: Path, rows: list[dict[str, Any]], append: bool) -> None:
+    """Write evaluation rows as CSV (appending, or replacing the file), with the header when the file is new."""
+    new_file = not append or not path.exists()
+    with path.open("a" if append else "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
+        if new_file:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
 def read_results(path: str | Path) -> list[dict[str, Any]]:
     """The evaluation rows of a results CSV written by :class:`EpisodeEvalCallback` (empty if there is none yet).
 
     :param path: The ``results.csv`` file, or a run directory that holds one.
     :return: One dict per evaluation with the keys of :data:`RESULT_FIELDS` (``episode`` an int, the rest floats).
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / "results.csv"
+    path = _results_file(path)
     if not path.is_file():
         return []
     with path.open() as handle:
@@ -50,25 +64,14 @@ def drop_results_after(path: str | Path, episode: int, dropped_name: str = "resu
     :param dropped_name: File name, in the same folder, that receives the moved rows.
     :return: The number of rows moved.
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / "results.csv"
+    path = _results_file(path)
     rows = read_results(path)
     kept = [row for row in rows if row["episode"] <= episode]
     dropped = [row for row in rows if row["episode"] > episode]
     if not dropped:
         return 0
-    dropped_path = path.with_name(dropped_name)
-    new_file = not dropped_path.exists()
-    with dropped_path.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
-        if new_file:
-            writer.writeheader()
-        writer.writerows(dropped)
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
-        writer.writeheader()
-        writer.writerows(kept)
+    _write_rows(path.with_name(dropped_name), dropped, append=True)
+    _write_rows(path, kept, append=False)
     path.with_suffix(".json").write_text(json.dumps(kept, indent=1))
     return len(dropped)
 
@@ -176,10 +179,5 @@ class EpisodeEvalCallback(BaseCallback):
         if self.results_path is None:
             return
         self.results_path.parent.mkdir(parents=True, exist_ok=True)
-        new_file = not self.results_path.exists()
-        with self.results_path.open("a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=RESULT_FIELDS)
-            if new_file:
-                writer.writeheader()
-            writer.writerow(self.results[-1])
+        _write_rows(self.results_path, self.results[-1:], append=True)
         self.results_path.with_suffix(".json").write_text(json.dumps(self.results, indent=1))
