@@ -23,8 +23,9 @@ Each ``.npz`` chunk holds ``obs`` (E, T+1, obs_dim) float32, ``actions`` (E, T, 
 (E, T+1, goal_dim), ``has_influence`` and ``is_contact`` (E, T) bool (the label of step ``t`` is about the state
 ``s_t`` the step starts from), ``is_success`` (E,) (final step) and ``snapshot_episode`` (E,) (-1 for random).
 
-FetchPickAndPlace labels come from ``cai_envs.InfluenceLabelWrapper`` (up to 17 probe actions simulated from a
-bit-exact snapshot per step; its contact screen skips the probes only where no robot geom can reach the object).
+Fetch labels (FetchPickAndPlace, FetchRotTable) come from ``cai_envs.InfluenceLabelWrapper`` (up to 17 probe actions
+simulated from a bit-exact snapshot per step; its contact screen skips the probes only where no robot geom can reach
+the object).
 
 Run ``python benchmarks/influence_data.py --env OneDSlide-v0`` to build the data of one environment (the benchmark
 ``benchmarks/influence_detection.py`` calls the same functions).
@@ -48,7 +49,7 @@ import numpy as np
 import torch as th
 
 #: Episode length and observation layout of each supported environment.
-ENV_IDS = ("OneDSlide-v0", "FetchPickAndPlace-v4")
+ENV_IDS = ("OneDSlide-v0", "FetchPickAndPlace-v4", "FetchRotTable-v0")
 
 
 @dataclass
@@ -105,7 +106,9 @@ def make_plan(env_id: str, smoke: bool = False) -> DataPlan:
     split, from different rollout seeds (the paper used separate training runs; two shared cores did not allow
     that). FetchPickAndPlace: what fits a few hours on
     two shared cores -- train 1,000 (250 random + 750 agent), validation 200 (50 + 150), test 1,000 (500 random,
-    500 agent); one agent provides train and test agent data (different rollouts, different seeds).
+    500 agent); one agent provides train and test agent data (different rollouts, different seeds). FetchRotTable
+    (``cai_envs:FetchRotTable-v0``, 29-dim observations, the turning table moves the block too): the FetchPickAndPlace
+    sizes and settings.
     """
     if env_id == "OneDSlide-v0":
         plan = DataPlan(env_id, 30, [2], 1.0, agent_episodes=600, snapshot_every=100, n_eval=50)
@@ -122,7 +125,7 @@ def make_plan(env_id: str, smoke: bool = False) -> DataPlan:
                 "test": [Part("random", 8, 5_000), Part("agent", 8, 6_000, 0)],
             }
         return plan
-    if env_id == "FetchPickAndPlace-v4":
+    if env_id in ("FetchPickAndPlace-v4", "FetchRotTable-v0"):
         plan = DataPlan(env_id, 50, [3, 4, 5], 50.0, agent_episodes=2_000, snapshot_every=500, n_eval=20)
         plan.splits = {
             "train": [Part("random", 250, 11_000), Part("agent", 750, 12_000, 0)],
@@ -152,8 +155,8 @@ def log(message: str) -> None:
 
 def make_plain_env(env_id: str) -> gym.Env:
     """The environment without labels (agent training and evaluation)."""
-    if env_id == "OneDSlide-v0":
-        return gym.make("cai_envs:OneDSlide-v0")
+    if env_id in ("OneDSlide-v0", "FetchRotTable-v0"):
+        return gym.make(f"cai_envs:{env_id}")
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
@@ -544,15 +547,26 @@ def data_summary(cache: Path, plan: DataPlan) -> dict[str, Any]:
 
 
 def build_all(
-    cache: Path, plan: DataPlan, stages: tuple[str, ...] = ("agent", "data"), parts: tuple[str, ...] = ("random", "agent")
+    cache: Path,
+    plan: DataPlan,
+    stages: tuple[str, ...] = ("agent", "data"),
+    parts: tuple[str, ...] = ("random", "agent"),
+    splits: tuple[str, ...] | None = None,
 ) -> None:
-    """Run the stages for one environment (each resumes from what is on disk)."""
+    """Run the stages for one environment (each resumes from what is on disk).
+
+    :param splits: The splits the data stage builds (default: all of the plan's). Processes that build different
+        splits or parts can run side by side; two on the same split and part would write the same chunks.
+    """
     th.set_num_threads(1)
+    unknown = sorted(set(splits or ()) - set(plan.splits))
+    if unknown:
+        raise ValueError(f"unknown splits {unknown}; {plan.env_id} has {list(plan.splits)}")
     if "agent" in stages:
         for seed in plan.agent_seeds():
             train_agent(cache, plan, seed)
     if "data" in stages:
-        for split in plan.splits:
+        for split in splits or tuple(plan.splits):
             collect_split(cache, plan, split, parts)
 
 
@@ -563,11 +577,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", default="results/cache/influence", type=Path)
     parser.add_argument("--stages", default="agent,data", help="comma-separated subset of agent,data")
     parser.add_argument("--parts", default="random,agent", help="comma-separated subset of random,agent (data stage)")
+    parser.add_argument("--splits", default=None, help="comma-separated subset of train,val,test (data stage)")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes (seconds)")
     args = parser.parse_args(argv)
     plan = make_plan(args.env, smoke=args.smoke)
     parts = tuple(args.parts.split(","))
-    build_all(args.cache, plan, tuple(args.stages.split(",")), parts)
+    splits = tuple(args.splits.split(",")) if args.splits else None
+    build_all(args.cache, plan, tuple(args.stages.split(",")), parts, splits)
     summary = data_summary(args.cache, plan) if "data" in args.stages and "agent" in parts else {}
     print(json.dumps({"plan": asdict(plan), "summary": summary}, indent=1, default=str))
     return 0

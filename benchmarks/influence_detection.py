@@ -353,8 +353,14 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     from sb3_cai.influence import CAIModel, CAIScorer
 
     test = transitions(idata.load_split(args.cache, plan.env_id, "test"), plan.goal_obs_index)
+    # The privileged "did the object move?" reference: the size of the step's achieved-goal change (needs s_{t+1}).
+    displacement = np.linalg.norm(test["delta_goal"].astype(np.float64), axis=1)
     np.savez_compressed(
-        args.cache / plan.env_id / "test_labels.npz", label=test["label"], contact=test["contact"], source=test["source"]
+        args.cache / plan.env_id / "test_labels.npz",
+        label=test["label"],
+        contact=test["contact"],
+        source=test["source"],
+        displacement=displacement,
     )
     action_space = spaces.Box(-1.0, 1.0, shape=(test["actions"].shape[1],), dtype=np.float32)
     for noise, seed in my_jobs(args):
@@ -395,17 +401,19 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
                         "val_mse": history["best_mse"],
                     }
                 )
-    for subset in SUBSETS:  # the privileged reference: did the gripper touch the object during this step?
-        mask = np.ones(len(test["label"]), bool) if subset == "all" else test["source"] == SUBSETS.index(subset) - 1
-        results.append(
-            {
-                "noise": 0.0,
-                "seed": -1,
-                "method": "contact_flag",
-                "subset": subset,
-                **metrics(test["label"][mask], test["contact"][mask].astype(float)),
-            }
-        )
+    # Privileged references: did the gripper touch the object during this step, and how far did the object move?
+    for method, reference in (("contact_flag", test["contact"].astype(float)), ("displacement", displacement)):
+        for subset in SUBSETS:
+            mask = np.ones(len(test["label"]), bool) if subset == "all" else test["source"] == SUBSETS.index(subset) - 1
+            results.append(
+                {
+                    "noise": 0.0,
+                    "seed": -1,
+                    "method": method,
+                    "subset": subset,
+                    **metrics(test["label"][mask], reference[mask]),
+                }
+            )
     out = args.out_env
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(results, indent=1))
@@ -461,6 +469,17 @@ def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> Non
                     kw = dict(color=colours[method], alpha=0.7, lw=1, label=names[method] if seed == 0 else None)
                     axes[0, col].plot(fpr, tpr, **kw)
                     axes[1, col].plot(rec, prec, **kw)
+    if "displacement" in labels.files:  # the privileged "the object moved" reference, one line (no model)
+        for col in range(len(SUBSETS)):
+            mask = np.ones(len(labels["label"]), bool) if col == 0 else labels["source"] == col - 1
+            y, s = labels["label"][mask], labels["displacement"][mask]
+            if y.all() or not y.any():
+                continue
+            fpr, tpr, _ = roc_curve(y, s)
+            prec, rec, _ = precision_recall_curve(y, s)
+            kw = dict(color="tab:gray", alpha=0.9, lw=1, ls="--", label="‖Δ achieved goal‖ (privileged)")
+            axes[0, col].plot(fpr, tpr, **kw)
+            axes[1, col].plot(rec, prec, **kw)
     for col, subset in enumerate(SUBSETS):
         mask = np.ones(len(labels["label"]), bool) if subset == "all" else labels["source"] == col - 1
         share = labels["label"][mask].mean() if mask.any() else float("nan")
@@ -533,6 +552,7 @@ def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, An
         (f"cai_k{HEADLINE_K}", f"CAI (K = {HEADLINE_K})"),
         ("entropy", "predictive entropy"),
         ("contact_flag", "contact flag (privileged)"),
+        ("displacement", "object displacement ‖Δ achieved goal‖ (privileged)"),
     ):
         for subset in SUBSETS:
             sel = select(noise=0.0, method=method, subset=subset)

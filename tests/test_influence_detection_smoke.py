@@ -6,6 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -36,7 +39,14 @@ def test_benchmark_smoke_every_stage_and_resume(tmp_path: Path) -> None:
         assert (out / name).is_file(), name
     rows = json.loads((out / "metrics.json").read_text())
     methods = {r["method"] for r in rows}
-    assert {"cai_k8", "cai_k16", "cai_k32", "cai_k64", "entropy", "contact_flag"} <= methods
+    assert {"cai_k8", "cai_k16", "cai_k32", "cai_k64", "entropy", "contact_flag", "displacement"} <= methods
+    # The displacement reference is ROC-AUC of ‖Δ achieved goal‖ of the cached test steps against their labels.
+    from sklearn.metrics import roc_auc_score
+
+    cached = np.load(tmp_path / "cache" / "smoke" / "OneDSlide-v0" / "test_labels.npz")
+    row = next(r for r in rows if r["method"] == "displacement" and r["subset"] == "all")
+    assert row["roc_auc"] == pytest.approx(roc_auc_score(cached["label"], cached["displacement"]))
+    assert (cached["displacement"] >= 0).all() and cached["displacement"].max() > 0
     assert {r["noise"] for r in rows} == {0.0, 0.05, 0.1, 0.2}
     data = json.loads((out / "data_summary.json").read_text())
     assert data["test"]["random"]["episodes"] > 0 and data["test"]["agent"]["episodes"] > 0
@@ -59,7 +69,6 @@ def test_example_runs(tmp_path: Path) -> None:
 
 def test_noise_on_inputs_keeps_the_target_clean() -> None:
     """``transitions``: state noise moves input and target together; input-only noise leaves the target exact."""
-    import numpy as np
     from helpers import load_benchmark
 
     bench = load_benchmark("influence_detection")
@@ -87,3 +96,14 @@ def test_noise_on_inputs_keeps_the_target_clean() -> None:
     np.testing.assert_allclose(
         states["delta_goal"].reshape(3, 4, 2)[:, :-1], noisy_obs[:, 1:, [1, 2]] - noisy_obs[:, :-1, [1, 2]], atol=1e-6
     )
+
+
+def test_data_stage_rejects_unknown_splits(tmp_path: Path) -> None:
+    """``build_all(splits=...)`` names the split it does not know instead of building nothing."""
+    from helpers import load_benchmark
+
+    idata = load_benchmark("influence_data")
+    plan = idata.make_plan("FetchRotTable-v0", smoke=True)
+    assert plan.goal_obs_index == [3, 4, 5] and plan.target_scale == 50.0
+    with pytest.raises(ValueError, match=r"unknown splits \['tset'\]"):
+        idata.build_all(tmp_path, plan, stages=("data",), splits=("tset",))
