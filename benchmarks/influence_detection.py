@@ -46,6 +46,8 @@ K_VALUES = (8, 16, 32, 64)
 HEADLINE_K = 64
 NOISE_LEVELS = (0.0, 0.05, 0.10, 0.20)
 SUBSETS = ("all", "random", "agent")
+#: Object displacement per step (achieved-goal units, metres on Fetch) above which the object counts as moved.
+MOVED_THRESHOLD = 1e-3
 
 
 @dataclass
@@ -534,6 +536,40 @@ def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> Non
     plt.close(fig)
 
 
+def moved_split_table(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, Any]:
+    """ROC-AUC / AP of CAI (K = 64), predictive entropy and the displacement on the test steps in which the object
+    moved by more than ``MOVED_THRESHOLD`` and on those in which it did not (mean ± std over the clean model seeds).
+
+    On FetchRotTable the turning table moves the block without the agent, so "the object moved" is no influence label
+    there; the first row asks whether the score separates the agent's influence from that motion, the second whether
+    it finds influence the agent did not exercise (the label is about what some action could do).
+
+    :return: ``{"moved": …, "not moved": …}``; empty if the cached labels predate the displacement reference.
+    """
+    labels = np.load(args.cache / plan.env_id / "test_labels.npz")
+    if "displacement" not in labels.files:
+        return {}
+    y, displacement = labels["label"], labels["displacement"]
+    per_seed: list[dict[str, np.ndarray]] = []
+    for seed in range(args.seeds):
+        path = model_path(args.cache, plan.env_id, 0.0, seed)
+        score_file = path.with_name(path.stem + "_scores.npz")
+        if score_file.exists():
+            with np.load(score_file) as z:
+                if len(z["entropy"]) == len(y):
+                    per_seed.append({"cai": z[f"cai_k{HEADLINE_K}"], "entropy": z["entropy"]})
+    table: dict[str, Any] = {}
+    for name, mask in (("moved", displacement > MOVED_THRESHOLD), ("not moved", displacement <= MOVED_THRESHOLD)):
+        entry: dict[str, Any] = {"share": float(mask.mean()), "positive_share": float(y[mask].mean()) if mask.any() else 0.0}
+        for method in ("cai", "entropy"):
+            rows = [metrics(y[mask], scores[method][mask]) for scores in per_seed]
+            entry[method] = {k: _agg(rows, k)[:2] for k in ("roc_auc", "ap")}
+        reference = metrics(y[mask], displacement[mask])
+        entry["displacement"] = {k: (reference[k], 0.0) for k in ("roc_auc", "ap")}
+        table[name] = entry
+    return table
+
+
 def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, Any]:
     """Tables (``summary.md``, ``summary.json``) and figures (``curves.png``, ``k_noise.png``)."""
     out = args.out_env
@@ -589,6 +625,25 @@ def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, An
             f"| {p:.2f} | {_cell(c, 'roc_auc')} | {_cell(c, 'ap')} | {_cell(e, 'roc_auc')} | {_cell(e, 'ap')} | {len(c)} |"
         )
     summary["tables"]["noise"] = noise_table
+    # Moved vs not moved: can the score tell the agent's influence apart from the object moving for other reasons?
+    moved_table = moved_split_table(args, plan)
+    if moved_table:
+        summary["tables"]["moved_split"] = moved_table
+        lines += [
+            "",
+            f"Test steps split by whether the object moved (‖Δ achieved goal‖ > {MOVED_THRESHOLD:g}):",
+            "",
+            "| steps | share of test steps | positive share | CAI ROC-AUC | CAI AP | entropy ROC-AUC | entropy AP "
+            "| displacement ROC-AUC | displacement AP |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, entry in moved_table.items():
+            cells = [
+                f"{_fmt(*entry[m][k])}" if m != "displacement" else f"{entry[m][k][0]:.3f}"
+                for m in ("cai", "entropy", "displacement")
+                for k in ("roc_auc", "ap")
+            ]
+            lines.append(f"| {name} | {entry['share']:.3f} | {entry['positive_share']:.3f} | " + " | ".join(cells) + " |")
     # Model training.
     history_files = [(p, s, model_path(args.cache, plan.env_id, p, s).with_suffix(".json")) for p, s in model_jobs(args)]
     models = [json.loads(f.read_text()) | {"noise": p, "seed": s} for p, s, f in history_files if f.exists()]

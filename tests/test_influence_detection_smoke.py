@@ -41,12 +41,20 @@ def test_benchmark_smoke_every_stage_and_resume(tmp_path: Path) -> None:
     methods = {r["method"] for r in rows}
     assert {"cai_k8", "cai_k16", "cai_k32", "cai_k64", "entropy", "contact_flag", "displacement"} <= methods
     # The displacement reference is ROC-AUC of ‖Δ achieved goal‖ of the cached test steps against their labels.
+    from helpers import load_benchmark
     from sklearn.metrics import roc_auc_score
 
+    bench = load_benchmark("influence_detection")
     cached = np.load(tmp_path / "cache" / "smoke" / "OneDSlide-v0" / "test_labels.npz")
     row = next(r for r in rows if r["method"] == "displacement" and r["subset"] == "all")
     assert row["roc_auc"] == pytest.approx(roc_auc_score(cached["label"], cached["displacement"]))
     assert (cached["displacement"] >= 0).all() and cached["displacement"].max() > 0
+    # The moved / not-moved split covers every test step once, with each part's positive share.
+    split = json.loads((out / "summary.json").read_text())["tables"]["moved_split"]
+    moved = cached["displacement"] > bench.MOVED_THRESHOLD
+    assert split["moved"]["share"] + split["not moved"]["share"] == pytest.approx(1.0)
+    assert split["moved"]["share"] == pytest.approx(moved.mean())
+    assert split["moved"]["positive_share"] == pytest.approx(cached["label"][moved].mean())
     assert {r["noise"] for r in rows} == {0.0, 0.05, 0.1, 0.2}
     data = json.loads((out / "data_summary.json").read_text())
     assert data["test"]["random"]["episodes"] > 0 and data["test"]["agent"]["episodes"] > 0
