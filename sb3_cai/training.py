@@ -14,6 +14,7 @@ A run directory holds::
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import time
@@ -63,13 +64,24 @@ def algorithm_class(name: str) -> type[OffPolicyAlgorithm]:
     return classes[name]
 
 
-def ensure_env_registered(env_id: str) -> None:
+def ensure_env_registered(env_id: str) -> str:
     """Make sure ``env_id`` can be made: register gymnasium-robotics' and cai_envs' environments.
 
+    An id with a ``module:`` prefix (``"cai_envs:FetchRotTable-v0"``, as ``gym.make`` accepts it) imports the module,
+    which must register the id.
+
     :param env_id: A gymnasium id, possibly with a ``module:`` prefix.
+    :return: The registered id without the module prefix (what ``gym.spec`` looks up).
     """
     if ":" in env_id:
-        return  # gym.make imports the module itself
+        module, bare_id = env_id.split(":", 1)
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ConfigError(f"Environment {env_id!r}: cannot import module {module!r} ({error})") from error
+        if bare_id not in gym.registry:
+            raise ConfigError(f"Unknown environment {env_id!r}: importing {module!r} did not register {bare_id!r}")
+        return bare_id
     import cai_envs  # noqa: F401  (registers on import)
 
     if env_id not in gym.registry:
@@ -78,6 +90,7 @@ def ensure_env_registered(env_id: str) -> None:
         gym.register_envs(gymnasium_robotics)
     if env_id not in gym.registry:
         raise ConfigError(f"Unknown environment {env_id!r}: not registered by gymnasium, gymnasium-robotics or cai_envs")
+    return env_id
 
 
 def episode_length(env_id: str) -> int:
@@ -85,8 +98,7 @@ def episode_length(env_id: str) -> int:
 
     :param env_id: A registered gymnasium id.
     """
-    ensure_env_registered(env_id)
-    spec = gym.spec(env_id)
+    spec = gym.spec(ensure_env_registered(env_id))
     if spec.max_episode_steps is None:
         raise ConfigError(f"Environment {env_id!r} has no time limit (max_episode_steps); HER needs one")
     return int(spec.max_episode_steps)

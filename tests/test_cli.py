@@ -221,6 +221,8 @@ def _has_wrapper(env: Any, wrapper: type) -> bool:
     [
         (["--preset", "nope"], "Unknown preset 'nope'"),
         (["--env", "NoSuchEnv-v0"], "Unknown environment 'NoSuchEnv-v0'"),
+        (["--env", "cai_envs:NoSuchEnv-v0"], "importing 'cai_envs' did not register 'NoSuchEnv-v0'"),
+        (["--env", "no_such_module:FetchRotTable-v0"], "cannot import module 'no_such_module'"),
         (["--set", "agent.no_such_key=1"], "agent.no_such_key"),
         (["--set", "nosection.key=1"], "nosection"),
         (["--set", "agent.learning_rate=fast"], "'agent.learning_rate' expects a number"),
@@ -560,3 +562,14 @@ def test_sac(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert data["num_timesteps"] == 10 * 30
     assert "ent_coef_optimizer" in params  # a SAC checkpoint
     assert data["replay_buffer_class"] is CAIHerReplayBuffer
+
+
+@pytest.mark.parametrize(
+    ("env_id", "steps"), [("cai_envs:FetchRotTable-v0", 50), ("FetchRotTable-v0", 50), ("cai_envs:OneDSlide-v0", 30)]
+)
+def test_module_prefixed_env_ids_resolve(env_id: str, steps: int) -> None:
+    """``module:id`` (the form ``gym.make`` accepts and the docs show) gives the same time limit as the bare id."""
+    from sb3_cai import training
+
+    assert training.ensure_env_registered(env_id) == env_id.split(":", 1)[-1]
+    assert training.episode_length(env_id) == steps
