@@ -304,6 +304,17 @@ def model_path(cache: Path, env_id: str, noise: float, seed: int) -> Path:
     return cache / env_id / "models" / f"noise{round(noise * 100):02d}_s{seed}.pt"
 
 
+def score_path(cache: Path, env_id: str, noise: float, seed: int) -> Path:
+    """Where the test-split scores of one model are cached (next to the model)."""
+    path = model_path(cache, env_id, noise, seed)
+    return path.with_name(path.stem + "_scores.npz")
+
+
+def subset_mask(source: np.ndarray, subset: str) -> np.ndarray:
+    """The test steps of one of :data:`SUBSETS` (``source`` per step: 0 random policy, 1 agent; ``all``: every step)."""
+    return np.ones(len(source), bool) if subset == "all" else source == SUBSETS.index(subset) - 1
+
+
 def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: ModelSettings) -> None:
     """Train every missing model."""
     train_raw = idata.load_split(args.cache, plan.env_id, "train")
@@ -317,7 +328,7 @@ def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: Model
             path, settings, len(train_raw["actions"]) * plan.episode_length, len(val_raw["actions"]) * plan.episode_length
         ):
             continue
-        path.with_name(path.stem + "_scores.npz").unlink(missing_ok=True)  # scores of an older state of this model
+        score_path(args.cache, plan.env_id, noise, seed).unlink(missing_ok=True)  # scores of an older state of this model
         path.parent.mkdir(parents=True, exist_ok=True)
         std = obs_std * noise if noise > 0 else None
         train = transitions(train_raw, plan.goal_obs_index, std, seed=1_000 + seed, noisy_target=noisy_target)
@@ -367,7 +378,7 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     action_space = spaces.Box(-1.0, 1.0, shape=(test["actions"].shape[1],), dtype=np.float32)
     for noise, seed in my_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
-        score_file = path.with_name(path.stem + "_scores.npz")
+        score_file = score_path(args.cache, plan.env_id, noise, seed)
         if (score_file.exists() and _n_scored(score_file) == len(test["label"])) or not path.exists():
             continue
         model = CAIModel.load(path)
@@ -382,7 +393,7 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     results: list[dict[str, Any]] = []
     for noise, seed in model_jobs(args):
         path = model_path(args.cache, plan.env_id, noise, seed)
-        score_file = path.with_name(path.stem + "_scores.npz")
+        score_file = score_path(args.cache, plan.env_id, noise, seed)
         if not score_file.exists() or _n_scored(score_file) != len(test["label"]):
             log(f"{plan.env_id}: {score_file.name} not there yet (or of another test set); left out of metrics.json")
             continue
@@ -391,7 +402,7 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
         history = json.loads(path.with_suffix(".json").read_text())
         for method, values in scores.items():
             for subset in SUBSETS:
-                mask = np.ones(len(values), bool) if subset == "all" else test["source"] == SUBSETS.index(subset) - 1
+                mask = subset_mask(test["source"], subset)
                 results.append(
                     {
                         "noise": noise,
@@ -406,7 +417,7 @@ def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
     # Privileged references: did the gripper touch the object during this step, and how far did the object move?
     for method, reference in (("contact_flag", test["contact"].astype(float)), ("displacement", displacement)):
         for subset in SUBSETS:
-            mask = np.ones(len(test["label"]), bool) if subset == "all" else test["source"] == SUBSETS.index(subset) - 1
+            mask = subset_mask(test["source"], subset)
             results.append(
                 {
                     "noise": 0.0,
@@ -455,35 +466,33 @@ def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> Non
     fig, axes = plt.subplots(2, 3, figsize=(13, 8))
     colours = {f"cai_k{HEADLINE_K}": "tab:blue", "entropy": "tab:orange"}
     names = {f"cai_k{HEADLINE_K}": f"CAI (K={HEADLINE_K})", "entropy": "pred. entropy"}
+
+    def draw(col: int, scores: np.ndarray, **style: Any) -> None:
+        """ROC (top row) and PR (bottom row) curves of ``scores`` on the test subset of column ``col``."""
+        mask = subset_mask(labels["source"], SUBSETS[col])
+        y, s = labels["label"][mask], scores[mask]
+        if y.all() or not y.any():
+            return
+        fpr, tpr, _ = roc_curve(y, s)
+        prec, rec, _ = precision_recall_curve(y, s)
+        axes[0, col].plot(fpr, tpr, **style)
+        axes[1, col].plot(rec, prec, **style)
+
     for seed in range(args.seeds):
-        path = model_path(args.cache, plan.env_id, 0.0, seed)
-        if not path.with_name(path.stem + "_scores.npz").exists():
+        score_file = score_path(args.cache, plan.env_id, 0.0, seed)
+        if not score_file.exists():
             continue
-        with np.load(path.with_name(path.stem + "_scores.npz")) as z:
+        with np.load(score_file) as z:
             for method in colours:
-                for col, subset in enumerate(SUBSETS):
-                    mask = np.ones(len(labels["label"]), bool) if subset == "all" else labels["source"] == col - 1
-                    y, s = labels["label"][mask], z[method][mask]
-                    if y.all() or not y.any():
-                        continue
-                    fpr, tpr, _ = roc_curve(y, s)
-                    prec, rec, _ = precision_recall_curve(y, s)
-                    kw = dict(color=colours[method], alpha=0.7, lw=1, label=names[method] if seed == 0 else None)
-                    axes[0, col].plot(fpr, tpr, **kw)
-                    axes[1, col].plot(rec, prec, **kw)
+                for col in range(len(SUBSETS)):
+                    draw(col, z[method], color=colours[method], alpha=0.7, lw=1, label=names[method] if seed == 0 else None)
     if "displacement" in labels.files:  # the privileged "the object moved" reference, one line (no model)
         for col in range(len(SUBSETS)):
-            mask = np.ones(len(labels["label"]), bool) if col == 0 else labels["source"] == col - 1
-            y, s = labels["label"][mask], labels["displacement"][mask]
-            if y.all() or not y.any():
-                continue
-            fpr, tpr, _ = roc_curve(y, s)
-            prec, rec, _ = precision_recall_curve(y, s)
-            kw = dict(color="tab:gray", alpha=0.9, lw=1, ls="--", label="‖Δ achieved goal‖ (privileged)")
-            axes[0, col].plot(fpr, tpr, **kw)
-            axes[1, col].plot(rec, prec, **kw)
+            draw(
+                col, labels["displacement"], color="tab:gray", alpha=0.9, lw=1, ls="--", label="‖Δ achieved goal‖ (privileged)"
+            )
     for col, subset in enumerate(SUBSETS):
-        mask = np.ones(len(labels["label"]), bool) if subset == "all" else labels["source"] == col - 1
+        mask = subset_mask(labels["source"], subset)
         share = labels["label"][mask].mean() if mask.any() else float("nan")
         axes[0, col].plot([0, 1], [0, 1], "k:", lw=0.8)
         axes[0, col].set(
@@ -552,8 +561,7 @@ def moved_split_table(args: argparse.Namespace, plan: idata.DataPlan) -> dict[st
     y, displacement = labels["label"], labels["displacement"]
     per_seed: list[dict[str, np.ndarray]] = []
     for seed in range(args.seeds):
-        path = model_path(args.cache, plan.env_id, 0.0, seed)
-        score_file = path.with_name(path.stem + "_scores.npz")
+        score_file = score_path(args.cache, plan.env_id, 0.0, seed)
         if score_file.exists():
             with np.load(score_file) as z:
                 if len(z["entropy"]) == len(y):
