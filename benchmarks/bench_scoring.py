@@ -3,7 +3,12 @@
 Scores random states with the RL model (4 × 256 Tanh, action_dim 4, target_dim 3) at K sampled actions per state,
 using all CPU cores on purpose, and times, in the same run, the bare matrix products of the same layers on the same
 row batches (``torch.addmm`` on ``chunk × K`` rows, no activation, no KL). The ratio says how close scoring gets to the
-machine's matmul speed. Median of several repeats.
+machine's matmul speed. Median of several repeats, the workloads alternating so that all see the same machine load.
+
+With more than one thread, both sides are timed in the two ways of using the cores: torch's intra-op threading (every
+operation split over the threads) and chunk threads (whole chunks side by side, one torch thread each: what the
+scorer does by default, ``CAIScorer(n_threads=None)``). The matmul baseline is the faster of its two, so the ratio is
+against the best this machine does with these matrix products.
 
     python benchmarks/bench_scoring.py                      # 25- and 29-dim observations
     python benchmarks/bench_scoring.py --time-transitions 500000 --obs-dims 25
@@ -16,7 +21,8 @@ import os
 import platform
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch as th
@@ -25,16 +31,17 @@ from gymnasium import spaces
 from sb3_cai.influence import CAIModel, CAIScorer
 
 
-def interleaved_medians(first: Callable[[], object], second: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """Median wall-clock seconds of each workload, alternating them so that both see the same machine load."""
-    first(), second()  # warm-up (allocator, thread pool, kernels)
-    times: tuple[list[float], list[float]] = ([], [])
+def interleaved_medians(workloads: Sequence[Callable[[], object]], repeats: int) -> list[float]:
+    """Median wall-clock seconds of each workload, alternating them so that all see the same machine load."""
+    for fn in workloads:  # warm-up (allocator, thread pool, kernels)
+        fn()
+    times: list[list[float]] = [[] for _ in workloads]
     for _ in range(repeats):
-        for fn, bucket in ((first, times[0]), (second, times[1])):
+        for fn, bucket in zip(workloads, times, strict=True):
             start = time.perf_counter()
             fn()
             bucket.append(time.perf_counter() - start)
-    return statistics.median(times[0]), statistics.median(times[1])
+    return [statistics.median(bucket) for bucket in times]
 
 
 def make_model(obs_dim: int, action_dim: int, target_dim: int, hidden: tuple[int, ...]) -> CAIModel:
@@ -45,10 +52,15 @@ def make_model(obs_dim: int, action_dim: int, target_dim: int, hidden: tuple[int
     return model.eval()
 
 
-def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int) -> Callable[[], None]:
-    """Plain ``addmm`` calls with the shapes of every linear layer of ``model`` on ``chunk × K``-row batches."""
+def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int, n_threads: int = 1) -> Callable[[], None]:
+    """
+    Plain ``addmm`` calls with the shapes of every linear layer of ``model`` on ``chunk × K``-row batches.
+
+    :param n_threads: 1: the calling thread (with torch's intra-op threads); more: the chunks split over this many
+        threads with one torch thread each, like the scorer's chunk threads.
+    """
     in_dim = model.obs_dim + model.action_dim
-    widths = [layer.out_features for layer in model.hidden]  # type: ignore[union-attr]
+    widths = [int(layer.out_features) for layer in model.hidden if isinstance(layer, th.nn.Linear)]
     shapes = list(zip([in_dim, *widths[:-1]], widths, strict=True))
     shapes += [(widths[-1], model.target_dim)] * 2  # mean and variance heads
     weights = [(th.randn(n_in, n_out) / n_in**0.5, th.zeros(n_out)) for n_in, n_out in shapes]
@@ -57,9 +69,9 @@ def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int) 
     n_chunks, last = divmod(n_states, chunk)
     chunk_rows = [rows] * n_chunks + ([last * n_actions] if last else [])
 
-    def run() -> None:
+    def run_chunks(my_rows: list[int]) -> None:
         with th.inference_mode():
-            for r in chunk_rows:
+            for r in my_rows:
                 x = x0[:r]
                 for (w, b), (n_in, _) in zip(weights[:-2], shapes[:-2], strict=True):
                     assert x.shape[1] == n_in
@@ -67,7 +79,18 @@ def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int) 
                 th.addmm(weights[-2][1], x, weights[-2][0])
                 th.addmm(weights[-1][1], x, weights[-1][0])
 
-    return run
+    if n_threads == 1:
+        return lambda: run_chunks(chunk_rows)
+
+    def run_threaded() -> None:
+        process_threads = th.get_num_threads()
+        try:
+            with ThreadPoolExecutor(n_threads, initializer=th.set_num_threads, initargs=(1,)) as pool:
+                list(pool.map(run_chunks, [chunk_rows[i::n_threads] for i in range(n_threads)]))
+        finally:
+            th.set_num_threads(process_threads)
+
+    return run_threaded
 
 
 def flops_per_state(model: CAIModel, n_actions: int) -> float:
@@ -80,26 +103,45 @@ def bench_one(obs_dim: int, args: argparse.Namespace) -> dict[str, float]:
     space = spaces.Box(-1.0, 1.0, (args.action_dim,), dtype=np.float32)
     scorer = CAIScorer(model, space, n_actions=args.n_actions, seed=0, chunk_size=args.chunk_size)
     obs = np.random.default_rng(0).normal(size=(args.n_states, obs_dim)).astype(np.float32)
-    t_score, t_matmul = interleaved_medians(
-        lambda: scorer(obs), matmul_workload(model, args.n_states, scorer.chunk_size, args.n_actions), args.repeats
-    )
-    score_rate, matmul_rate = args.n_states / t_score, args.n_states / t_matmul
+    threads, chunk = th.get_num_threads(), scorer.chunk_size
+    workloads: dict[str, Callable[[], object]] = {
+        "scorer": lambda: scorer(obs),
+        "matmul": matmul_workload(model, args.n_states, chunk, args.n_actions),
+    }
+    if threads > 1:  # the default scorer runs chunk threads; also time both sides the other way
+        intra_op = CAIScorer(model, space, n_actions=args.n_actions, seed=0, chunk_size=args.chunk_size, n_threads=1)
+        workloads["scorer_intra_op"] = lambda: intra_op(obs)
+        workloads["matmul_chunk_threads"] = matmul_workload(model, args.n_states, chunk, args.n_actions, threads)
+    seconds = dict(zip(workloads, interleaved_medians(list(workloads.values()), args.repeats), strict=True))
+    rates = {name: args.n_states / value for name, value in seconds.items()}
+    matmul_rate = max(rates["matmul"], rates.get("matmul_chunk_threads", 0.0))
+    score_rate = rates["scorer"]
     gflops = flops_per_state(model, args.n_actions) * matmul_rate / 1e9
     print(
-        f"obs_dim {obs_dim:3d}  K {args.n_actions}  chunk {scorer.chunk_size}  "
+        f"obs_dim {obs_dim:3d}  K {args.n_actions}  chunk {chunk}  threads {threads}  "
         f"scorer {score_rate:9.0f} states/s  matmul {matmul_rate:9.0f} states/s ({gflops:.0f} GFLOP/s)  "
         f"achieved/matmul {score_rate / matmul_rate:6.1%}  "
         f"500k transitions ≈ {500_000 / score_rate:.1f} s (from the rate)"
     )
+    if threads > 1:
+        print(
+            f"    chunk threads: scorer {rates['scorer']:.0f}, matmul {rates['matmul_chunk_threads']:.0f} states/s;  "
+            f"intra-op threads: scorer {rates['scorer_intra_op']:.0f}, matmul {rates['matmul']:.0f} states/s"
+        )
     result = {
         "obs_dim": obs_dim,
-        "chunk": scorer.chunk_size,
+        "chunk": chunk,
+        "threads": threads,
         "scorer_states_per_s": score_rate,
         "matmul_states_per_s": matmul_rate,
         "matmul_gflops": gflops,
         "ratio": score_rate / matmul_rate,
         "seconds_per_500k": 500_000 / score_rate,
     }
+    if threads > 1:
+        result["scorer_intra_op_states_per_s"] = rates["scorer_intra_op"]
+        result["matmul_intra_op_states_per_s"] = rates["matmul"]
+        result["matmul_chunk_threads_states_per_s"] = rates["matmul_chunk_threads"]
     if args.time_transitions:
         big = np.random.default_rng(1).normal(size=(args.time_transitions, obs_dim)).astype(np.float32)
         start = time.perf_counter()

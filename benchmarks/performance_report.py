@@ -123,16 +123,27 @@ def _run_line(data: dict[str, Any]) -> str:
 
 def scoring_section(runs: dict[str, dict[str, Any]]) -> list[str]:
     lines = ["## Scoring", "", "Target: ≥ 75 % of the same-FLOP matmul throughput (all cores).", ""]
-    lines += ["| threads | obs_dim | scorer states/s | matmul states/s (GFLOP/s) | achieved / matmul | 500k transitions |"]
-    lines += ["|---|---|---|---|---|---|"]
+    lines += [
+        "With several threads the scorer runs whole chunks side by side (one torch thread each) and the matmul "
+        "baseline is the faster of chunk threads and torch's intra-op threads; the last two columns give both ways.",
+        "",
+        "| threads | obs_dim | scorer states/s | matmul states/s (GFLOP/s) | achieved / matmul | 500k transitions "
+        "| chunk threads: scorer / matmul | intra-op threads: scorer / matmul |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for key in ("scoring_all", "scoring_one"):
         if key not in runs:
             continue
         for r in runs[key]["results"]:
+            if "matmul_chunk_threads_states_per_s" in r:
+                chunk_cells = f"{r['scorer_states_per_s']:,.0f} / {r['matmul_chunk_threads_states_per_s']:,.0f}"
+                intra_cells = f"{r['scorer_intra_op_states_per_s']:,.0f} / {r['matmul_intra_op_states_per_s']:,.0f}"
+            else:
+                chunk_cells = intra_cells = "–"
             lines.append(
                 f"| {runs[key]['threads']} | {r['obs_dim']} | {r['scorer_states_per_s']:,.0f} | "
                 f"{r['matmul_states_per_s']:,.0f} ({r['matmul_gflops']:.0f}) | {r['ratio']:.1%} | "
-                f"{r['seconds_per_500k']:.0f} s |"
+                f"{r['seconds_per_500k']:.0f} s | {chunk_cells} | {intra_cells} |"
             )
     lines.append("")
     lines += [f"- {_run_line(runs[key])}" for key in ("scoring_all", "scoring_one") if key in runs]

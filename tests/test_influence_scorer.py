@@ -146,6 +146,43 @@ def test_determinism_and_chunking() -> None:
     np.testing.assert_allclose(scorer.action_scores(obs, scorer.sample_actions(300)).mean(1), reference, rtol=1e-5)
 
 
+@pytest.mark.parametrize("n_threads", [2, 3])
+def test_chunk_threads_match_one_thread(n_threads: int) -> None:
+    # 50 states in chunks of 4: 13 chunks, more than the chunks in flight, and a short last one.
+    model = trained_like_model()
+    obs = np.random.default_rng(3).normal(size=(50, 25))
+    space = spaces.Box(-1, 1, (4,))
+    process_threads = th.get_num_threads()
+
+    def scorer(threads: int) -> CAIScorer:
+        return CAIScorer(model, space, seed=11, chunk_size=4, n_threads=threads)
+
+    # Same stream of actions and the same per-chunk computation: identical up to rounding (bitwise on this CPU).
+    np.testing.assert_allclose(scorer(n_threads)(obs), scorer(1)(obs), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(scorer(n_threads).entropy(obs), scorer(1).entropy(obs), rtol=1e-6, atol=1e-9)
+    candidates = scorer(1).sample_actions(50)
+    threaded = scorer(n_threads).action_scores(obs, candidates)
+    assert threaded.shape == (50, 32)
+    np.testing.assert_allclose(threaded, scorer(1).action_scores(obs, candidates), rtol=1e-6, atol=1e-9)
+    assert scorer(n_threads)(obs[:0]).shape == (0,)
+    assert th.get_num_threads() == process_threads  # the workers' set_num_threads(1) does not leak
+
+
+def test_chunk_threads_auto_choice_and_errors() -> None:
+    space = spaces.Box(-1, 1, (4,))
+    assert CAIScorer(trained_like_model(), space).n_threads == th.get_num_threads()  # CAIModel on the CPU
+    assert CAIScorer(LinearGaussian(1.0, 0.5), BOX1).n_threads == 1  # other modules: the calling thread only
+    assert CAIScorer(LinearGaussian(1.0, 0.5), BOX1, n_threads=3).n_threads == 3
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="n_threads"):
+            CAIScorer(LinearGaussian(1.0, 0.5), BOX1, n_threads=bad)  # type: ignore[arg-type]
+    # An error in a worker thread reaches the caller, and the torch thread setting survives it.
+    process_threads = th.get_num_threads()
+    with pytest.raises(ValueError, match="non-finite mean"):
+        CAIScorer(NaNModel(1.0, 0.5), BOX1, chunk_size=2, n_threads=2)(np.zeros((20, 1)))
+    assert th.get_num_threads() == process_threads
+
+
 def test_generic_module_path_matches_forward_expanded() -> None:
     model = trained_like_model().eval()
 

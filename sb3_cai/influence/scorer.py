@@ -1,6 +1,8 @@
 """From raw observations to CAI scores: sample actions, query the forward model in one batched pass, estimate the KL."""
 
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 import torch as th
@@ -16,6 +18,8 @@ from sb3_cai.influence.utils import module_mode
 # chunks (docs/performance.md); a GPU wants large batches. Either way the memory stays bounded (tens of MiB).
 AUTO_CHUNK_ROWS = {"cpu": 2_048, "cuda": 262_144}
 _DEFAULT_CHUNK_ROWS = 2_048
+# Chunks in flight per worker thread when scoring on several CPU threads (bounds the memory of sampled actions).
+_CHUNKS_IN_FLIGHT_PER_WORKER = 2
 
 
 def _check_box(action_space: spaces.Space) -> spaces.Box:
@@ -70,6 +74,12 @@ class CAIScorer:
     :param approx: KL estimate, see :func:`~sb3_cai.influence.kl.kl_to_mixture`; ``"var_prod"`` = ½(upper + lower).
     :param chunk_size: States per forward pass; ``None`` picks one for the device from :data:`AUTO_CHUNK_ROWS`.
     :param device: Device for the computation; ``None`` uses the model's device. The model is not moved.
+    :param n_threads: CPU threads that score chunks side by side, each chunk on one thread (torch's intra-op
+        threading of the small per-chunk operations scales poorly, see docs/performance.md). ``None`` (auto) uses
+        ``torch.get_num_threads()`` threads when the model is a :class:`~sb3_cai.influence.model.CAIModel` on the CPU,
+        and one (the calling thread, with torch's own threading) otherwise; ``1`` always scores in the calling thread.
+        The sampled actions, and so the scores up to floating-point rounding, do not depend on it; the process's torch
+        thread setting is the same after a call as before.
     """
 
     def __init__(
@@ -81,6 +91,7 @@ class CAIScorer:
         approx: KLApproximation = "var_prod",
         chunk_size: int | None = None,
         device: th.device | str | None = None,
+        n_threads: int | None = None,
     ) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
@@ -101,6 +112,11 @@ class CAIScorer:
         if chunk_size is not None and (not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1):
             raise ValueError(f"chunk_size must be a positive integer or None, got {chunk_size!r}")
         self._chunk_size = None if chunk_size is None else int(chunk_size)
+        if n_threads is not None and (
+            not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or n_threads < 1
+        ):
+            raise ValueError(f"n_threads must be a positive integer or None, got {n_threads!r}")
+        self._n_threads = None if n_threads is None else int(n_threads)
         model_device, self.dtype = _model_device_dtype(model)
         self.device = th.device(device) if device is not None else model_device
         self._rng = np.random.default_rng(seed)
@@ -114,6 +130,17 @@ class CAIScorer:
             return self._chunk_size
         rows = AUTO_CHUNK_ROWS.get(self.device.type, _DEFAULT_CHUNK_ROWS)
         return max(1, rows // self.n_actions)
+
+    @property
+    def n_threads(self) -> int:
+        """CPU threads that score chunks side by side (see the ``n_threads`` parameter); 1 on a GPU."""
+        if self.device.type != "cpu":
+            return 1
+        if self._n_threads is not None:
+            return self._n_threads
+        from sb3_cai.influence.model import CAIModel  # the scorer itself does not depend on the model class
+
+        return th.get_num_threads() if isinstance(self.model, CAIModel) else 1
 
     def sample_actions(self, n_states: int) -> np.ndarray:
         """
@@ -190,24 +217,61 @@ class CAIScorer:
     ) -> np.ndarray:
         """Apply ``fn(obs, actions)`` chunk by chunk (fresh uniform actions unless candidates are given)."""
         n_states = obs.shape[0]
-        out: np.ndarray | None = None
         chunk = self.chunk_size
-        with module_mode(self.model, False), th.inference_mode(), parametrize.cached():
-            for start in range(0, n_states, chunk):
-                stop = min(start + chunk, n_states)
-                actions = self.sample_actions(stop - start) if candidates is None else candidates[start:stop]
-                obs_t = th.as_tensor(obs[start:stop], device=self.device).to(self.dtype)
-                actions_t = th.as_tensor(actions, device=self.device).to(self.dtype)
+        bounds = [(start, min(start + chunk, n_states)) for start in range(0, n_states, chunk)]
+        out = np.empty((n_states,) if candidates is None else (n_states, candidates.shape[1]), dtype=np.float64)
+
+        def inputs(start: int, stop: int) -> tuple[th.Tensor, th.Tensor]:
+            # Drawn here, in chunk order, so that the actions do not depend on the number of threads.
+            actions = self.sample_actions(stop - start) if candidates is None else candidates[start:stop]
+            obs_t = th.as_tensor(obs[start:stop], device=self.device).to(self.dtype)
+            return obs_t, th.as_tensor(actions, device=self.device).to(self.dtype)
+
+        def evaluate(obs_t: th.Tensor, actions_t: th.Tensor) -> np.ndarray:
+            with th.inference_mode():  # thread-local: entered by whichever thread computes the chunk
                 result = fn(obs_t, actions_t)
                 if not bool(th.isfinite(result).all()):
                     raise ValueError("CAI computation produced non-finite values; check the model and the observations")
-                values = result.cpu().numpy().astype(np.float64)
-                if out is None:
-                    out = np.empty((n_states, *values.shape[1:]), dtype=np.float64)
-                out[start:stop] = values
-        if out is None:  # no states
-            out = np.empty((0,) if candidates is None else (0, candidates.shape[1]), dtype=np.float64)
+                return result.cpu().numpy()
+
+        n_threads = min(self.n_threads, len(bounds))
+        with module_mode(self.model, False), parametrize.cached():
+            if n_threads <= 1:
+                for start, stop in bounds:
+                    out[start:stop] = evaluate(*inputs(start, stop))
+            else:
+                self._map_chunks_threaded(bounds, inputs, evaluate, out, n_threads)
         return out
+
+    @staticmethod
+    def _map_chunks_threaded(
+        bounds: list[tuple[int, int]],
+        inputs: Callable[[int, int], tuple[th.Tensor, th.Tensor]],
+        evaluate: Callable[[th.Tensor, th.Tensor], np.ndarray],
+        out: np.ndarray,
+        n_threads: int,
+    ) -> None:
+        """Score chunks on ``n_threads`` worker threads with one torch thread each; a bounded number in flight."""
+        process_threads = th.get_num_threads()
+        pending: deque[tuple[int, int, Future[np.ndarray]]] = deque()
+        try:
+            with ThreadPoolExecutor(n_threads, initializer=th.set_num_threads, initargs=(1,)) as pool:
+                try:
+                    for start, stop in bounds:
+                        pending.append((start, stop, pool.submit(evaluate, *inputs(start, stop))))
+                        if len(pending) >= _CHUNKS_IN_FLIGHT_PER_WORKER * n_threads:
+                            first, last, future = pending.popleft()
+                            out[first:last] = future.result()
+                    while pending:
+                        first, last, future = pending.popleft()
+                        out[first:last] = future.result()
+                except BaseException:
+                    for _, _, future in pending:
+                        future.cancel()
+                    raise
+        finally:
+            # A worker's set_num_threads(1) also changes the number torch reports process-wide: put it back.
+            th.set_num_threads(process_threads)
 
     def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""
