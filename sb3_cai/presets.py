@@ -23,6 +23,7 @@ on top of the preset, and the user's overrides on top of both.
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 from sb3_cai.config import Config, ConfigError, deep_update
@@ -58,6 +59,10 @@ BASE_CONFIG: Config = {
         "net_arch": [256, 256, 256],
         "norm_obs": True,
         "clip_obs": 5.0,
+        # The paper's DDPG also has these two (Table S3: 1.0 and [-1/(1-γ), 0]); SB3's DDPG has neither, so they are
+        # off by default and the presets are SB3 DDPG. Setting either trains sb3_cai.ddpg.RegularizedDDPG.
+        "action_l2_penalty": 0.0,
+        "q_target_clip": None,  # null, "sparse" (= [-1/(1-γ), 0]) or [low, high]
         "device": "auto",
     },
     "her": {
@@ -163,6 +168,42 @@ def uses_cai_model(config: Config) -> bool:
     """
     cai = config["cai"]
     return cai["prioritization"] != "uniform" or bool(cai["bonus"]) or bool(cai["active"])
+
+
+def uses_regularized_ddpg(config: Config) -> bool:
+    """Whether a configuration asks for the paper's DDPG regularisers (:class:`~sb3_cai.ddpg.RegularizedDDPG`).
+
+    :param config: A full configuration.
+    """
+    agent = config["agent"]
+    return config["algo"] == "ddpg" and (agent["action_l2_penalty"] > 0 or agent["q_target_clip"] is not None)
+
+
+def q_target_clip_bounds(config: Config) -> tuple[float, float] | None:
+    """``agent.q_target_clip`` as ``(low, high)``: ``"sparse"`` means ``[−1/(1−γ), 0]`` at the run's γ.
+
+    :param config: A full configuration.
+    """
+    clip = config["agent"]["q_target_clip"]
+    if clip is None:
+        return None
+    if clip == "sparse":
+        from sb3_cai.ddpg import sparse_return_bounds
+
+        try:
+            return sparse_return_bounds(config["agent"]["gamma"])
+        except ValueError as error:
+            raise ConfigError(f'agent.q_target_clip="sparse": {error}') from error
+    if (
+        not isinstance(clip, (list, tuple))
+        or len(clip) != 2
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in clip)
+        or not clip[0] < clip[1]
+    ):
+        raise ConfigError(
+            f'Configuration value agent.q_target_clip={clip!r}: use null, "sparse" or [low, high] with low < high'
+        )
+    return float(clip[0]), float(clip[1])
 
 
 def training_callback_kwargs(config: Config) -> dict[str, Any]:
@@ -275,6 +316,7 @@ def validate_config(config: Config) -> None:
         ("agent.action_noise_sigma", config["agent"]["action_noise_sigma"] >= 0),
         ("agent.random_eps", 0 <= config["agent"]["random_eps"] <= 1),
         ("agent.clip_obs", config["agent"]["clip_obs"] > 0),
+        ("agent.action_l2_penalty", config["agent"]["action_l2_penalty"] >= 0),
         ("her.n_sampled_goal", config["her"]["n_sampled_goal"] >= 0),
         ("her.goal_selection_strategy", config["her"]["goal_selection_strategy"] in ("future", "final", "episode")),
         ("cai.prioritization", config["cai"]["prioritization"] in ("rank", "proportional", "uniform")),
@@ -308,6 +350,13 @@ def validate_config(config: Config) -> None:
             raise ConfigError(f"Configuration value {key}={value!r} is out of range")
     if config["algo"] not in ("ddpg", "td3", "sac", "tqc"):
         raise ConfigError(f"Configuration value algo={config['algo']!r}: choose one of ddpg, td3, sac, tqc")
+    q_target_clip_bounds(config)  # raises on a malformed value
+    regularized = config["agent"]["action_l2_penalty"] > 0 or config["agent"]["q_target_clip"] is not None
+    if regularized and config["algo"] != "ddpg":
+        raise ConfigError(
+            f"agent.action_l2_penalty and agent.q_target_clip are the paper's DDPG settings; algo={config['algo']!r} "
+            "does not support them (use algo=ddpg or leave them at 0 / null)"
+        )
     if not all(isinstance(h, int) and h > 0 for h in config["cai"]["hidden_sizes"]):
         raise ConfigError(f"Configuration value cai.hidden_sizes={config['cai']['hidden_sizes']!r} must be positive integers")
     schedule = config["cai"]["schedule"]

@@ -39,8 +39,10 @@ from sb3_cai.presets import (
     BASE_CONFIG,
     bonus_wrapper_kwargs,
     exploration_callback_kwargs,
+    q_target_clip_bounds,
     training_callback_kwargs,
     uses_cai_model,
+    uses_regularized_ddpg,
 )
 
 CONFIG_FILE = "config.yaml"
@@ -62,6 +64,19 @@ def algorithm_class(name: str) -> type[OffPolicyAlgorithm]:
     if name not in classes:
         raise ConfigError(f"Unknown algorithm {name!r}; choose one of ddpg, td3, sac, tqc")
     return classes[name]
+
+
+def agent_class(config: Config) -> type[OffPolicyAlgorithm]:
+    """The class that trains (and resumes) a run: :func:`algorithm_class` of ``config["algo"]``, or
+    :class:`~sb3_cai.ddpg.RegularizedDDPG` for DDPG with ``agent.action_l2_penalty`` or ``agent.q_target_clip`` set.
+
+    :param config: The run configuration.
+    """
+    if uses_regularized_ddpg(config):
+        from sb3_cai.ddpg import RegularizedDDPG
+
+        return RegularizedDDPG
+    return algorithm_class(config["algo"])
 
 
 def ensure_env_registered(env_id: str) -> str:
@@ -162,7 +177,7 @@ def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> Off
     agent = config["agent"]
     horizon = episode_length(config["env"])
     n_envs = config["n_envs"]
-    algo_class = algorithm_class(config["algo"])
+    algo_class = agent_class(config)
     replay_buffer_class: type[HerReplayBuffer]
     buffer_kwargs: dict[str, Any] = {
         "n_sampled_goal": config["her"]["n_sampled_goal"] if config["her"]["enabled"] else 0,
@@ -197,6 +212,9 @@ def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> Off
         assert env.action_space.shape is not None, "DDPG/TD3 need a Box action space"
         action_dim = int(np.prod(env.action_space.shape))
         kwargs["action_noise"] = NormalActionNoise(np.zeros(action_dim), agent["action_noise_sigma"] * np.ones(action_dim))
+    if uses_regularized_ddpg(config):
+        kwargs["action_l2_penalty"] = agent["action_l2_penalty"]
+        kwargs["q_target_clip"] = q_target_clip_bounds(config)
     return algo_class("MultiInputPolicy", env, **kwargs)
 
 
@@ -372,7 +390,7 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
     if isinstance(env, VecNormalize):
         env = _load_vec_normalize(checkpoint / "vecnormalize.pkl", env.venv)
     try:
-        agent = algorithm_class(config["algo"]).load(
+        agent = agent_class(config).load(
             checkpoint / "model.zip", env=env, tensorboard_log=str(run_dir / "tb"), device=config["agent"]["device"]
         )
     except Exception as error:  # SB3 raises many types for a damaged zip

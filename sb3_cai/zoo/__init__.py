@@ -14,13 +14,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from sb3_cai.config import Config
+from sb3_cai.config import Config, ConfigError
 from sb3_cai.presets import (
     bonus_wrapper_kwargs,
     exploration_callback_kwargs,
     make_config,
     training_callback_kwargs,
     uses_cai_model,
+    uses_regularized_ddpg,
 )
 
 #: The envs that get hyperparameters (FetchRotTable and 1D-Slide need ``--gym-packages cai_envs``).
@@ -38,6 +39,11 @@ def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
     :param config: A configuration from :func:`sb3_cai.presets.make_config`.
     :param horizon: The env's episode length.
     """
+    if uses_regularized_ddpg(config):
+        raise ConfigError(
+            "agent.action_l2_penalty / agent.q_target_clip need sb3_cai.RegularizedDDPG, which rl-zoo3's fixed --algo "
+            "table cannot load; train such runs with `sb3-cai train`"
+        )
     agent, her, cai = config["agent"], config["her"], config["cai"]
     n_sampled_goal = her["n_sampled_goal"] if her["enabled"] else 0
     buffer_kwargs = f"n_sampled_goal={n_sampled_goal}, goal_selection_strategy={her['goal_selection_strategy']!r}"
