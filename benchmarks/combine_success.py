@@ -15,6 +15,7 @@ Usage::
     python benchmarks/combine_success.py results/sample_efficiency/FetchPush-v4_success.csv \\
         results/sample_efficiency_fetchpush_s2/FetchPush-v4_success.csv --name FetchPush-v4 \\
         --out results/sample_efficiency_fetchpush_combined
+    # --relabel CSV PRESET NAME renames one study's arm, e.g. a `her` run with other agent settings
 """
 
 import argparse
@@ -27,11 +28,17 @@ import numpy as np
 Curves = dict[str, dict[int, dict[int, float]]]  # preset -> seed -> episode -> success
 
 
-def read_curves(paths: list[Path]) -> Curves:
+def read_curves(paths: list[Path], relabel: dict[tuple[str, str], str] | None = None) -> Curves:
     """The rows of several success CSVs; the same (preset, seed, episode) in two files must agree.
 
     :param paths: CSV files written by ``sample_efficiency.py``.
+    :param relabel: ``(file, preset) -> new name``, for arms that share a preset name across studies (e.g. ``her``
+        with other agent settings); ``file`` as given in ``paths``.
     """
+    relabel = relabel or {}
+    unknown = {file for file, _ in relabel} - {str(path) for path in paths}
+    if unknown:
+        raise SystemExit(f"--relabel names files that are not among the inputs: {sorted(unknown)}")
     curves: Curves = defaultdict(lambda: defaultdict(dict))
     for path in paths:
         with path.open(newline="") as handle:
@@ -40,6 +47,7 @@ def read_curves(paths: list[Path]) -> Curves:
                 raise SystemExit(f"{path}: expected the columns preset, seed, episode, success; got {reader.fieldnames}")
             for row in reader:
                 preset, seed, episode, success = row["preset"], int(row["seed"]), int(row["episode"]), float(row["success"])
+                preset = relabel.get((str(path), preset), preset)
                 if not 0.0 <= success <= 1.0:
                     raise SystemExit(f"{path}: success {success} of {preset} seed {seed} at {episode} is not in [0, 1]")
                 known = curves[preset][seed].get(episode)
@@ -109,12 +117,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("csv", type=Path, nargs="+", help="success CSVs of sample_efficiency.py")
     parser.add_argument("--name", required=True, help="file-name stem and plot title, e.g. the env id")
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument(
+        "--relabel",
+        nargs=3,
+        action="append",
+        default=[],
+        metavar=("CSV", "PRESET", "NAME"),
+        help="call PRESET's rows of CSV NAME (arms of two studies that share a preset name)",
+    )
     parser.add_argument("--every", type=int, default=1_000, help="table columns every this many episodes")
     parser.add_argument("--window", type=int, nargs=2, default=(5_200, 7_000), metavar=("FIRST", "LAST"))
     args = parser.parse_args(argv)
     if args.every < 1 or args.window[0] > args.window[1]:
         raise SystemExit("--every must be >= 1 and --window FIRST <= LAST")
-    curves = read_curves(args.csv)
+    curves = read_curves(args.csv, {(file, preset): name for file, preset, name in args.relabel})
     if not curves:
         raise SystemExit("the CSVs hold no rows")
     args.out.mkdir(parents=True, exist_ok=True)

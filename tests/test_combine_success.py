@@ -47,3 +47,12 @@ def test_conflicting_rows_and_bad_files_are_errors(tmp_path: Path) -> None:
         combine.read_curves([bad])
     with pytest.raises(SystemExit, match="not in"):
         combine.read_curves([write_csv(tmp_path / "d.csv", [("her", 0, 100, 1.5)])])
+
+
+def test_relabel_separates_arms_of_the_same_name(tmp_path: Path) -> None:
+    first = write_csv(tmp_path / "a.csv", [("her", 0, 100, 0.1)])
+    other = write_csv(tmp_path / "b.csv", [("her", 0, 100, 0.2)])
+    curves = combine.read_curves([first, other], {(str(other), "her"): "her-paper"})
+    assert curves == {"her": {0: {100: 0.1}}, "her-paper": {0: {100: 0.2}}}
+    with pytest.raises(SystemExit, match="not among the inputs"):
+        combine.read_curves([first], {(str(other), "her"): "x"})
