@@ -100,7 +100,13 @@ def plot(curves: Curves, title: str, path: Path) -> None:
             ax.plot(list(rows), list(rows.values()), color=color, alpha=0.35, linewidth=0.9)
         common = sorted(set.intersection(*(set(rows) for rows in seeds.values())))
         mean = [np.mean([rows[e] for rows in seeds.values()]) for e in common]
-        ax.plot(common, mean, color=color, linewidth=2.2, label=f"{preset}: mean of {len(seeds)} seeds (thin: each seed)")
+        ax.plot(
+            common,
+            mean,
+            color=color,
+            linewidth=2.2,
+            label=f"{preset}: mean of {len(seeds)} seed{'s' if len(seeds) > 1 else ''} (thin: each seed)",
+        )
     ax.set_xlabel("training episodes")
     ax.set_ylabel("test success rate (final step)")
     ax.set_ylim(-0.02, 1.02)
