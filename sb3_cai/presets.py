@@ -170,13 +170,21 @@ def uses_cai_model(config: Config) -> bool:
     return cai["prioritization"] != "uniform" or bool(cai["bonus"]) or bool(cai["active"])
 
 
-def uses_regularized_ddpg(config: Config) -> bool:
-    """Whether a configuration asks for the paper's DDPG regularisers (:class:`~sb3_cai.ddpg.RegularizedDDPG`).
+def requests_ddpg_regularisers(config: Config) -> bool:
+    """Whether ``agent.action_l2_penalty`` or ``agent.q_target_clip`` is set (whatever the algorithm).
 
     :param config: A full configuration.
     """
     agent = config["agent"]
-    return config["algo"] == "ddpg" and (agent["action_l2_penalty"] > 0 or agent["q_target_clip"] is not None)
+    return agent["action_l2_penalty"] > 0 or agent["q_target_clip"] is not None
+
+
+def uses_regularized_ddpg(config: Config) -> bool:
+    """Whether a configuration trains :class:`~sb3_cai.ddpg.RegularizedDDPG`: DDPG with the paper's regularisers.
+
+    :param config: A full configuration.
+    """
+    return config["algo"] == "ddpg" and requests_ddpg_regularisers(config)
 
 
 def q_target_clip_bounds(config: Config) -> tuple[float, float] | None:
@@ -351,8 +359,7 @@ def validate_config(config: Config) -> None:
     if config["algo"] not in ("ddpg", "td3", "sac", "tqc"):
         raise ConfigError(f"Configuration value algo={config['algo']!r}: choose one of ddpg, td3, sac, tqc")
     q_target_clip_bounds(config)  # raises on a malformed value
-    regularized = config["agent"]["action_l2_penalty"] > 0 or config["agent"]["q_target_clip"] is not None
-    if regularized and config["algo"] != "ddpg":
+    if requests_ddpg_regularisers(config) and config["algo"] != "ddpg":
         raise ConfigError(
             f"agent.action_l2_penalty and agent.q_target_clip are the paper's DDPG settings; algo={config['algo']!r} "
             "does not support them (use algo=ddpg or leave them at 0 / null)"

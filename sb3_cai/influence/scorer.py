@@ -11,6 +11,7 @@ from torch import nn
 from torch.nn.utils import parametrize
 
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy, kl_to_mixture
+from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.utils import module_mode
 
 # Rows (state, action pairs) per forward pass when chunk_size is None. On a CPU, ~2,048 rows keep each layer's
@@ -138,8 +139,6 @@ class CAIScorer:
             return 1
         if self._n_threads is not None:
             return self._n_threads
-        from sb3_cai.influence.model import CAIModel  # the scorer itself does not depend on the model class
-
         return th.get_num_threads() if isinstance(self.model, CAIModel) else 1
 
     def sample_actions(self, n_states: int) -> np.ndarray:
