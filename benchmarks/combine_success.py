@@ -20,10 +20,14 @@ Usage::
 
 import argparse
 import csv
+import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sample_efficiency import episodes_to_reach
 
 Curves = dict[str, dict[int, dict[int, float]]]  # preset -> seed -> episode -> success
 
@@ -61,11 +65,6 @@ def read_curves(paths: list[Path], relabel: dict[tuple[str, str], str] | None = 
     }
 
 
-def first_reaching(rows: dict[int, float], threshold: float) -> int | None:
-    """The first evaluated episode with success ≥ ``threshold``, or ``None``."""
-    return next((episode for episode, success in rows.items() if success >= threshold), None)
-
-
 def runs_table(curves: Curves, every: int, window: tuple[int, int]) -> str:
     """Markdown table, one row per run (see the module docstring)."""
     last = max(max(rows) for seeds in curves.values() for rows in seeds.values())
@@ -80,8 +79,9 @@ def runs_table(curves: Curves, every: int, window: tuple[int, int]) -> str:
             at = " / ".join(f"{rows[m]:.2f}" if m in rows else "–" for m in marks)
             inside = [success for episode, success in rows.items() if window[0] <= episode <= window[1]]
             mean = f"{np.mean(inside):.3f}" if inside else "–"
-            reach = [first_reaching(rows, t) for t in (0.2, 0.5)]
-            reach_text = " / ".join(f"{r:,}" if r is not None else "–" for r in reach)
+            evaluations = [{"episode": episode, "success_rate": success} for episode, success in rows.items()]
+            reach = [episodes_to_reach(evaluations, threshold) for threshold in (0.2, 0.5)]
+            reach_text = " / ".join(f"{int(r):,}" if r is not None else "–" for r in reach)
             lines.append(f"| {preset} | {seed} | {max(rows):,} | {at} | {mean} | {max(rows.values()):.2f} | {reach_text} |")
     return "\n".join(lines) + "\n"
 
