@@ -22,13 +22,13 @@ import platform
 import statistics
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 
 from sb3_cai.influence import CAIModel, CAIScorer
+from sb3_cai.influence.utils import single_torch_thread_pool
 
 
 def interleaved_medians(workloads: Sequence[Callable[[], object]], repeats: int) -> list[float]:
@@ -83,12 +83,8 @@ def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int, 
         return lambda: run_chunks(chunk_rows)
 
     def run_threaded() -> None:
-        process_threads = th.get_num_threads()
-        try:
-            with ThreadPoolExecutor(n_threads, initializer=th.set_num_threads, initargs=(1,)) as pool:
-                list(pool.map(run_chunks, [chunk_rows[i::n_threads] for i in range(n_threads)]))
-        finally:
-            th.set_num_threads(process_threads)
+        with single_torch_thread_pool(n_threads) as pool:
+            list(pool.map(run_chunks, [chunk_rows[i::n_threads] for i in range(n_threads)]))
 
     return run_threaded
 

@@ -2,7 +2,7 @@
 
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 
 import numpy as np
 import torch as th
@@ -12,7 +12,7 @@ from torch.nn.utils import parametrize
 
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy, kl_to_mixture
 from sb3_cai.influence.model import CAIModel
-from sb3_cai.influence.utils import module_mode
+from sb3_cai.influence.utils import module_mode, single_torch_thread_pool
 
 # Rows (state, action pairs) per forward pass when chunk_size is None. On a CPU, ~2,048 rows keep each layer's
 # activations (2,048 × 256 floats = 2 MiB) and the (chunk, K, K) KL terms in cache, which measured faster than larger
@@ -251,26 +251,21 @@ class CAIScorer:
         n_threads: int,
     ) -> None:
         """Score chunks on ``n_threads`` worker threads with one torch thread each; a bounded number in flight."""
-        process_threads = th.get_num_threads()
         pending: deque[tuple[int, int, Future[np.ndarray]]] = deque()
-        try:
-            with ThreadPoolExecutor(n_threads, initializer=th.set_num_threads, initargs=(1,)) as pool:
-                try:
-                    for start, stop in bounds:
-                        pending.append((start, stop, pool.submit(evaluate, *inputs(start, stop))))
-                        if len(pending) >= _CHUNKS_IN_FLIGHT_PER_WORKER * n_threads:
-                            first, last, future = pending.popleft()
-                            out[first:last] = future.result()
-                    while pending:
+        with single_torch_thread_pool(n_threads) as pool:
+            try:
+                for start, stop in bounds:
+                    pending.append((start, stop, pool.submit(evaluate, *inputs(start, stop))))
+                    if len(pending) >= _CHUNKS_IN_FLIGHT_PER_WORKER * n_threads:
                         first, last, future = pending.popleft()
                         out[first:last] = future.result()
-                except BaseException:
-                    for _, _, future in pending:
-                        future.cancel()
-                    raise
-        finally:
-            # A worker's set_num_threads(1) also changes the number torch reports process-wide: put it back.
-            th.set_num_threads(process_threads)
+                while pending:
+                    first, last, future = pending.popleft()
+                    out[first:last] = future.result()
+            except BaseException:
+                for _, _, future in pending:
+                    future.cancel()
+                raise
 
     def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""

@@ -1,8 +1,10 @@
 """Small helpers shared by the scorer and the trainer."""
 
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
+import torch as th
 from torch import nn
 
 
@@ -22,3 +24,21 @@ def module_mode(module: nn.Module, training: bool) -> Iterator[None]:
     finally:
         for m, was_training in modes:
             m.training = was_training
+
+
+@contextmanager
+def single_torch_thread_pool(n_workers: int) -> Iterator[ThreadPoolExecutor]:
+    """
+    A thread pool whose workers run torch with one intra-op thread each (work split by the caller, not by torch).
+
+    A worker's ``torch.set_num_threads(1)`` also changes the number that torch reports process-wide, so the caller's
+    setting is put back when the pool is left, also on error.
+
+    :param n_workers: Worker threads.
+    """
+    process_threads = th.get_num_threads()
+    try:
+        with ThreadPoolExecutor(n_workers, initializer=th.set_num_threads, initargs=(1,)) as pool:
+            yield pool
+    finally:
+        th.set_num_threads(process_threads)
