@@ -22,6 +22,11 @@ Config = dict[str, Any]
 #: training the model. Every other key with a non-``None`` default refuses ``null``.
 NULLABLE_KEYS = frozenset({"cai.schedule_end"})
 
+#: Keys that take values of several types (``agent.q_target_clip``: ``null``, ``"sparse"`` or ``[low, high]``). An env's
+#: settings may give them a value of one type; an override of another type is still accepted and checked by
+#: :func:`sb3_cai.presets.validate_config`.
+ANY_TYPE_KEYS = frozenset({"agent.q_target_clip"})
+
 
 class ConfigError(ValueError):
     """A bad configuration key or value (the message names it)."""
@@ -72,15 +77,16 @@ def _coerce_float(path: str, value: Any) -> float:
 
 
 def coerce_value(path: str, default: Any, value: Any) -> Any:
-    """Check ``value`` against the type of ``default`` (ints are accepted for floats; ``None`` defaults accept anything;
-    ``null`` is refused unless the default is ``None`` or the key is in :data:`NULLABLE_KEYS`).
+    """Check ``value`` against the type of ``default`` (ints are accepted for floats; ``None`` defaults and the keys in
+    :data:`ANY_TYPE_KEYS` accept anything; ``null`` is refused unless the default is ``None`` or the key is in
+    :data:`NULLABLE_KEYS`).
 
     :param path: Dotted key, for error messages.
     :param default: The default value whose type is expected.
     :param value: The candidate value.
     :return: The value, converted where the conversion is lossless (int -> float, list -> tuple shape kept as list).
     """
-    if default is None:
+    if default is None or path in ANY_TYPE_KEYS:
         return value
     if value is None:
         if path in NULLABLE_KEYS:

@@ -59,8 +59,9 @@ BASE_CONFIG: Config = {
         "net_arch": [256, 256, 256],
         "norm_obs": True,
         "clip_obs": 5.0,
-        # The paper's DDPG also has these two (Table S3: 1.0 and [-1/(1-γ), 0]); SB3's DDPG has neither, so they are
-        # off by default and the presets are SB3 DDPG. Setting either trains sb3_cai.ddpg.RegularizedDDPG.
+        # The paper's DDPG also has these two (Table S3: 1.0 and [-1/(1-γ), 0]); SB3's DDPG has neither. Off here (plain
+        # SB3 DDPG, e.g. on 1D-Slide, which has no RL runs in the paper); the Fetch env settings turn them on
+        # (PAPER_DDPG_REGULARISERS). Setting either trains sb3_cai.ddpg.RegularizedDDPG.
         "action_l2_penalty": 0.0,
         "q_target_clip": None,  # null, "sparse" (= [-1/(1-γ), 0]) or [low, high]
         "device": "auto",
@@ -126,6 +127,12 @@ PRESETS: dict[str, Config] = {
     "cai-intrinsic": {"cai": {"bonus": True, "extrinsic_scale": 0.0, "reward_max": 1.0}, "her": {"enabled": False}},
 }
 
+#: The paper's two DDPG terms that SB3's DDPG lacks (Table S3): action L2 penalty 1 and Q targets clipped to
+#: [−1/(1−γ), 0]. Part of the Fetch env settings: without them DDPG + HER stayed at the trivial success level on
+#: FetchPush for 10,000 episodes where with them it learned (docs/results_sample_efficiency.md). They belong to DDPG:
+#: with another ``algo`` they are dropped unless set explicitly (see :func:`make_config`).
+PAPER_DDPG_REGULARISERS: Config = {"action_l2_penalty": 1.0, "q_target_clip": "sparse"}
+
 #: Environment-specific settings (spec §3 and §4); keys are env ids without the ``module:`` prefix.
 ENV_SETTINGS: dict[str, Config] = {
     # The paper has no RL runs on 1D-Slide: its schedule is scaled down to the env's size (30-step episodes, a 4-dim
@@ -146,15 +153,15 @@ ENV_SETTINGS: dict[str, Config] = {
             "max_var": 5.0,
         },
     },
-    "FetchPush-v4": {"cai": {"target_scale": 50.0}},
-    "FetchPickAndPlace-v4": {"cai": {"target_scale": 50.0}},
+    "FetchPush-v4": {"agent": PAPER_DDPG_REGULARISERS, "cai": {"target_scale": 50.0}},
+    "FetchPickAndPlace-v4": {"agent": PAPER_DDPG_REGULARISERS, "cai": {"target_scale": 50.0}},
     "FetchRotTable-v0": {
-        "agent": {"learning_rate": 3e-4, "gamma": 0.95, "tau": 0.01},
+        "agent": {**PAPER_DDPG_REGULARISERS, "learning_rate": 3e-4, "gamma": 0.95, "tau": 0.01},
         "cai": {"target_scale": 50.0, "hidden_sizes": [386, 386, 386, 386]},
         "episodes": 30_000,
     },
     "FetchRotTableDense-v0": {
-        "agent": {"learning_rate": 3e-4, "gamma": 0.95, "tau": 0.01},
+        "agent": {**PAPER_DDPG_REGULARISERS, "learning_rate": 3e-4, "gamma": 0.95, "tau": 0.01},
         "cai": {"target_scale": 50.0, "hidden_sizes": [386, 386, 386, 386]},
         "episodes": 30_000,
     },
@@ -285,6 +292,10 @@ def env_short_id(env_id: str) -> str:
 def make_config(preset: str, env_id: str | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Build the full configuration of a run: base settings, then the preset, the env's settings and the overrides.
 
+    The env's settings may turn on the paper's DDPG regularisers (:data:`PAPER_DDPG_REGULARISERS`); when the
+    overrides choose another ``algo`` (TD3, SAC, TQC have no such terms), they are turned off again unless the
+    overrides set them too (then :func:`validate_config` rejects the combination with a clear error).
+
     :param preset: One of :data:`PRESETS`.
     :param env_id: The gymnasium id (default: the base config's env).
     :param overrides: A nested mapping of user overrides (validated against the schema).
@@ -301,6 +312,10 @@ def make_config(preset: str, env_id: str | None = None, overrides: dict[str, Any
     if "preset" in overrides and overrides.pop("preset") != preset:
         raise ConfigError("The preset is chosen with --preset, not by an override")
     config = deep_update(config, overrides)
+    if config["algo"] != "ddpg":
+        for key in PAPER_DDPG_REGULARISERS:
+            if key not in overrides.get("agent", {}):
+                config["agent"][key] = copy.deepcopy(BASE_CONFIG["agent"][key])
     validate_config(config)
     return config
 

@@ -154,13 +154,15 @@ def test_sparse_return_bounds() -> None:
 
 
 def test_config_switches_to_regularized_ddpg() -> None:
-    plain = make_config("her", "FetchPush-v4")
+    plain = make_config("her", "FetchPush-v4", parse_overrides(["agent.action_l2_penalty=0", "agent.q_target_clip=null"]))
     assert not uses_regularized_ddpg(plain) and training.agent_class(plain) is DDPG
     paper = make_config("her", "FetchPush-v4", parse_overrides(["agent.action_l2_penalty=1.0", "agent.q_target_clip=sparse"]))
     assert uses_regularized_ddpg(paper) and training.agent_class(paper) is RegularizedDDPG
     assert q_target_clip_bounds(paper) == pytest.approx((-50.0, 0.0))
+    # The Fetch settings' "sparse" does not fix the key's type: a list or null still overrides it.
     explicit = make_config("her", "FetchPush-v4", parse_overrides(["agent.q_target_clip=[-20, 0]"]))
     assert q_target_clip_bounds(explicit) == (-20.0, 0.0)
+    assert q_target_clip_bounds(make_config("her", "FetchPush-v4", parse_overrides(["agent.q_target_clip=null"]))) is None
     for bad in (["agent.q_target_clip=[0, -1]"], ["agent.q_target_clip=wide"], ["agent.action_l2_penalty=-1"]):
         with pytest.raises(ConfigError, match="agent"):
             make_config("her", "FetchPush-v4", parse_overrides(bad))
@@ -182,10 +184,37 @@ def test_cli_run_trains_and_resumes_regularized_ddpg(tmp_path: Path, capsys: pyt
     assert resumed["_n_updates"] > data["_n_updates"] and resumed["action_l2_penalty"] == 1.0
 
 
-def test_zoo_refuses_the_regularisers() -> None:
-    from sb3_cai.zoo import zoo_env_hyperparams
+@pytest.mark.parametrize("preset", ["her", "cai-prio", "cai-all"])
+def test_fetch_presets_are_the_papers_ddpg(preset: str) -> None:
+    # Table S3: action L2 penalty 1 and Q targets clipped to [-1/(1-γ), 0] on every Fetch env, at that env's γ.
+    for env_id, gamma in (("FetchPush-v4", 0.98), ("FetchPickAndPlace-v4", 0.98), ("cai_envs:FetchRotTable-v0", 0.95)):
+        config = make_config(preset, env_id)
+        assert config["agent"]["gamma"] == gamma and training.agent_class(config) is RegularizedDDPG
+        assert config["agent"]["action_l2_penalty"] == 1.0
+        assert q_target_clip_bounds(config) == pytest.approx((-1.0 / (1.0 - gamma), 0.0))
+    # 1D-Slide has no RL runs in the paper: plain SB3 DDPG.
+    slide = make_config(preset, "OneDSlide-v0")
+    assert not uses_regularized_ddpg(slide) and training.agent_class(slide) is DDPG
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac", "tqc"])
+def test_other_algorithms_drop_the_ddpg_regularisers_of_the_env_settings(algo: str) -> None:
+    config = make_config("cai-prio", "FetchPush-v4", parse_overrides([f"algo={algo}"]))
+    assert config["agent"]["action_l2_penalty"] == 0.0 and config["agent"]["q_target_clip"] is None
+    assert not uses_regularized_ddpg(config)
+    # Asked for explicitly, they are an error that names the algorithm.
+    for explicit in ("agent.action_l2_penalty=1.0", "agent.q_target_clip=sparse"):
+        with pytest.raises(ConfigError, match=f"algo='{algo}'"):
+            make_config("cai-prio", "FetchPush-v4", parse_overrides([f"algo={algo}", explicit]))
+
+
+def test_zoo_refuses_the_regularisers_and_its_presets_are_plain_sb3_ddpg() -> None:
+    from sb3_cai.zoo import ZOO_OVERRIDES, zoo_env_hyperparams, zoo_hyperparams
 
     config = make_config("her", "FetchPush-v4", parse_overrides(["agent.action_l2_penalty=1.0"]))
     with pytest.raises(ConfigError, match="RegularizedDDPG"):
         zoo_env_hyperparams(config, 50)
-    assert zoo_env_hyperparams(make_config("her", "FetchPush-v4"), 50)["gamma"] == 0.98
+    assert zoo_env_hyperparams(make_config("her", "FetchPush-v4", ZOO_OVERRIDES), 50)["gamma"] == 0.98
+    # The zoo dicts of the Fetch envs exist (SB3's DDPG, which the zoo can load) and keep the env's other settings.
+    params = zoo_hyperparams("cai-prio")
+    assert params["FetchRotTable-v0"]["gamma"] == 0.95 and params["FetchPush-v4"]["learning_rate"] == 1e-3

@@ -8,6 +8,12 @@ The dicts are built from :mod:`sb3_cai.presets`, so the zoo and ``sb3-cai train`
 that the zoo ``eval()``s (``replay_buffer_class``, ``replay_buffer_kwargs``, ``policy_kwargs``, ``normalize``,
 ``monitor_kwargs``) are strings that only use names of the zoo's own module (``importlib``, ``dict``), because the
 zoo evaluates them there, where sb3-cai is not imported. Callbacks and the bonus wrapper load by dotted name.
+
+One difference to ``sb3-cai train``: the zoo trains SB3's own DDPG. Its fixed ``--algo`` table cannot load
+:class:`sb3_cai.RegularizedDDPG`, so the Fetch settings' action L2 penalty and Q-target clip
+(:data:`sb3_cai.presets.PAPER_DDPG_REGULARISERS`) are turned off in these dicts (:data:`ZOO_OVERRIDES`) — the zoo
+runs are SB3 DDPG + HER with the CAI components, like ``sb3-cai train --set agent.action_l2_penalty=0 --set
+agent.q_target_clip=null``.
 """
 
 from __future__ import annotations
@@ -23,6 +29,9 @@ from sb3_cai.presets import (
     uses_cai_model,
     uses_regularized_ddpg,
 )
+
+#: What the zoo dicts change relative to the presets: plain SB3 DDPG (see the module docstring).
+ZOO_OVERRIDES: dict[str, Any] = {"agent": {"action_l2_penalty": 0.0, "q_target_clip": None}}
 
 #: The envs that get hyperparameters (FetchRotTable and 1D-Slide need ``--gym-packages cai_envs``).
 ZOO_ENVS: dict[str, int] = {
@@ -88,8 +97,9 @@ def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
 
 
 def zoo_hyperparams(preset: str) -> dict[str, dict[str, Any]]:
-    """The zoo hyperparameter dict of a preset: one entry per env of :data:`ZOO_ENVS`.
+    """The zoo hyperparameter dict of a preset: one entry per env of :data:`ZOO_ENVS`, with :data:`ZOO_OVERRIDES`.
 
     :param preset: One of :data:`sb3_cai.presets.PRESETS`.
     """
-    return {env_id: zoo_env_hyperparams(make_config(preset, env_id), horizon) for env_id, horizon in ZOO_ENVS.items()}
+    configs = {env_id: make_config(preset, env_id, ZOO_OVERRIDES) for env_id in ZOO_ENVS}
+    return {env_id: zoo_env_hyperparams(configs[env_id], horizon) for env_id, horizon in ZOO_ENVS.items()}
