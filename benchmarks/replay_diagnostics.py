@@ -4,7 +4,9 @@ Loads the replay buffer of each run's checkpoint (``RUN/checkpoint/replay_buffer
 train``) and reports :func:`sb3_cai.replay_diagnostics.replay_diagnostics`: the share of stored steps in which the
 achieved goal (the object) moved, the share of such steps in batches sampled with the run's episode priorities, the
 enrichment factor, the mean age of replayed transitions, the top-10 episodes, and how well the stored CAI scores
-separate moved from unmoved steps. Prints a table, optionally writes JSON and a bar plot (PNG).
+separate moved from unmoved steps; and :func:`sb3_cai.replay_diagnostics.action_saturation`: the share of the stored
+(executed) action components at the bounds, over all stored episodes and over the newest 1,000 (a saturated DDPG
+actor). Prints a table, optionally writes JSON and a bar plot (PNG).
 
     python benchmarks/replay_diagnostics.py results/sample_efficiency/runs/FetchPush-v4_* \
         --json results/sample_efficiency/FetchPush-v4_replay.json --plot docs/_static/replay_fetchpush.png
@@ -19,9 +21,11 @@ from pathlib import Path
 import numpy as np
 from stable_baselines3.common.save_util import load_from_pkl
 
-from sb3_cai.replay_diagnostics import replay_diagnostics
+from sb3_cai.replay_diagnostics import action_saturation, replay_diagnostics
 
 BUFFER_FILE = Path("checkpoint") / "replay_buffer.pkl"
+#: Episodes of the "newest" action-saturation figure.
+NEWEST_EPISODES = 1_000
 
 
 def diagnose_runs(run_dirs: list[Path], moved_threshold: float) -> dict[str, dict[str, float]]:
@@ -37,7 +41,11 @@ def diagnose_runs(run_dirs: list[Path], moved_threshold: float) -> dict[str, dic
         path = run_dir / BUFFER_FILE
         if not path.is_file():
             continue
-        figures = replay_diagnostics(load_from_pkl(path), moved_threshold).as_dict()
+        buffer = load_from_pkl(path)
+        figures = replay_diagnostics(buffer, moved_threshold).as_dict()
+        for prefix, newest in (("actions_", None), ("newest_actions_", NEWEST_EPISODES)):
+            saturation = action_saturation(buffer, newest_episodes=newest).as_dict()
+            figures.update({f"{prefix}{key}": value for key, value in saturation.items()})
         state = run_dir / "checkpoint" / "state.json"
         if state.is_file():
             figures["episodes_done"] = float(json.loads(state.read_text())["episodes_done"])
@@ -51,15 +59,18 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
     """:return: A Markdown table of the main figures, one row per run."""
     lines = [
         "| run | episodes | moved steps: stored | in replay | enrichment | replay mass on moved episodes | "
-        "mean age, uniform / replay (steps) | top-10 mass | score vs moved: Spearman / ROC-AUC |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "mean age, uniform / replay (steps) | top-10 mass | score vs moved: Spearman / ROC-AUC | "
+        f"actions at a bound: all / newest {NEWEST_EPISODES} episodes | mean abs(action), newest |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, f in results.items():
         lines.append(
             f"| {name} | {f.get('episodes_done', f['n_episodes']):.0f} | {f['moved_step_share']:.3f} | "
             f"{f['replay_moved_step_share']:.3f} | {f['enrichment']:.1f}× | {f['replay_moved_episode_mass']:.2f} | "
             f"{f['mean_age']:.0f} / {f['replay_mean_age']:.0f} | {f['top10_mass']:.3f} | "
-            f"{f['score_moved_spearman']:.2f} / {f['score_moved_roc_auc']:.3f} |"
+            f"{f['score_moved_spearman']:.2f} / {f['score_moved_roc_auc']:.3f} | "
+            f"{f['actions_bound_share']:.3f} / {f['newest_actions_bound_share']:.3f} | "
+            f"{f['newest_actions_mean_abs_action']:.2f} |"
         )
     return "\n".join(lines)
 

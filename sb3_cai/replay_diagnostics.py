@@ -166,3 +166,59 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
         score_moved_spearman=spearman,
         score_moved_roc_auc=auc,
     )
+
+
+@dataclass(frozen=True)
+class ActionSaturation:
+    """
+    How often the stored actions sit at the bounds of the action space: the symptom of a saturated DDPG actor (its
+    tanh output pinned at ±1, so that exploration noise is clipped away), which the paper's action L2 penalty prevents.
+
+    The stored actions are what was executed, in SB3's scaled units ([−1, 1] for a Box): policy actions plus noise,
+    clipped, and uniform random ones (``random_eps``), which are at a bound with probability ≈ 0.
+
+    :param n_transitions: Transitions measured.
+    :param bound_share: Share of action components within ``tolerance`` of −1 or +1.
+    :param mean_abs_action: Mean absolute action component (0.5 for uniform random actions).
+    """
+
+    n_transitions: int
+    bound_share: float
+    mean_abs_action: float
+
+    def as_dict(self) -> dict[str, float]:
+        """:return: The fields as a plain dictionary (JSON-friendly)."""
+        return {key: float(value) for key, value in asdict(self).items()}
+
+
+def action_saturation(
+    buffer: HerReplayBuffer, newest_episodes: int | None = None, tolerance: float = 1e-3
+) -> ActionSaturation:
+    """
+    Share of stored action components at the bounds (±1 in SB3's scaled units) and mean ``|a|``.
+
+    :param buffer: A ``HerReplayBuffer`` (or :class:`~sb3_cai.CAIHerReplayBuffer`) of a Box action space.
+    :param newest_episodes: Only the newest this many finished episodes (by the row they started at); ``None``: all.
+    :param tolerance: Distance to ±1 that counts as at the bound, in ``[0, 1)``.
+    :return: See :class:`ActionSaturation`.
+    """
+    if not isinstance(buffer, HerReplayBuffer):
+        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    if not 0 <= tolerance < 1:
+        raise ValueError(f"tolerance must be in [0, 1), got {tolerance!r}")
+    if newest_episodes is not None and newest_episodes < 1:
+        raise ValueError(f"newest_episodes must be a positive integer or None, got {newest_episodes!r}")
+    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    if start_rows.shape[0] == 0:
+        raise ValueError("The buffer holds no finished episode to diagnose")
+    if newest_episodes is not None:
+        ages = (buffer.pos - 1 - start_rows) % buffer.buffer_size
+        keep = np.argsort(ages, kind="stable")[:newest_episodes]
+        start_rows, env_indices, lengths = start_rows[keep], env_indices[keep], lengths[keep]
+    rows, cols = episode_cells(start_rows, env_indices, lengths, buffer.buffer_size)
+    actions = np.abs(buffer.actions[rows, cols].astype(np.float64))
+    return ActionSaturation(
+        n_transitions=int(rows.shape[0]),
+        bound_share=float(np.mean(actions >= 1.0 - tolerance)),
+        mean_abs_action=float(actions.mean()),
+    )

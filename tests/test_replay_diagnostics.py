@@ -17,7 +17,7 @@ from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_cai import CAIHerReplayBuffer
-from sb3_cai.replay_diagnostics import episode_sums, moved_steps, replay_diagnostics
+from sb3_cai.replay_diagnostics import action_saturation, episode_sums, moved_steps, replay_diagnostics
 
 LENGTH = 5  # steps per synthetic episode
 STEP = 0.01  # how far the object moves in a moved step
@@ -45,8 +45,15 @@ class SlideGoalEnv(gym.Env):
         return self.observation_space.sample(), 0.0, False, False, {}
 
 
-def filled_buffer(moved_counts: list[int], buffer_size: int = 400, cls: type = CAIHerReplayBuffer, **kwargs: Any) -> Any:
-    """One env; episode k moves the object in its first ``moved_counts[k]`` steps; scored by a table if CAI."""
+def filled_buffer(
+    moved_counts: list[int],
+    buffer_size: int = 400,
+    cls: type = CAIHerReplayBuffer,
+    action_fn: Any = None,
+    **kwargs: Any,
+) -> Any:
+    """One env; episode k moves the object in its first ``moved_counts[k]`` steps; scored by a table if CAI; the
+    action of step t of episode k is ``action_fn(k, t)`` (default 0)."""
     venv = DummyVecEnv([SlideGoalEnv])
     buffer = cls(buffer_size, SlideGoalEnv.observation_space, SlideGoalEnv.action_space, venv, **kwargs)
     for episode, n_moved in enumerate(moved_counts):
@@ -65,7 +72,8 @@ def filled_buffer(moved_counts: list[int], buffer_size: int = 400, cls: type = C
             }
             reward = SlideGoalEnv().compute_reward(next_obs["achieved_goal"], next_obs["desired_goal"], None)
             done = np.array([t == LENGTH - 1])
-            buffer.add(obs, next_obs, np.zeros((1, 1), dtype=np.float32), reward, done, [{}])
+            action = 0.0 if action_fn is None else action_fn(episode, t)
+            buffer.add(obs, next_obs, np.full((1, 1), action, dtype=np.float32), reward, done, [{}])
             position = next_position
     return buffer
 
@@ -145,6 +153,35 @@ def test_scores_that_equal_the_movement_separate_it_perfectly() -> None:
     assert figures.score_moved_spearman == pytest.approx(1.0)
 
 
+ACTIONS = [1.0, -1.0, 0.9995, -0.5, 0.25]  # step t of every episode, scaled by the episode's factor below
+
+
+def _action(episode: int, t: int) -> float:
+    return ACTIONS[t] * (1.0 if episode % 2 == 0 else 0.5)  # odd episodes never reach a bound
+
+
+@pytest.mark.parametrize("cls", [CAIHerReplayBuffer, HerReplayBuffer])
+def test_action_saturation_against_brute_force_with_wrap_around(cls: type) -> None:
+    n_episodes, buffer_size = 7, 3 * LENGTH + 2  # the buffer keeps only the newest 3 whole episodes
+    buffer = filled_buffer([0] * n_episodes, buffer_size=buffer_size, cls=cls, action_fn=_action)
+    surviving = [4, 5, 6]
+
+    def brute(episodes: list[int], tolerance: float) -> tuple[float, float]:
+        values = np.abs([_action(k, t) for k in episodes for t in range(LENGTH)], dtype=np.float64)
+        return float(np.mean(values >= 1.0 - tolerance)), float(values.mean())
+
+    for newest, episodes in ((None, surviving), (2, [5, 6]), (1, [6]), (10, surviving)):
+        for tolerance in (1e-3, 1e-4):
+            result = action_saturation(buffer, newest_episodes=newest, tolerance=tolerance)
+            assert result.n_transitions == LENGTH * len(episodes)
+            share, mean_abs = brute(episodes, tolerance)
+            assert result.bound_share == pytest.approx(share) and result.mean_abs_action == pytest.approx(mean_abs, abs=1e-6)
+    # Even episodes: 2 of 5 components at exactly ±1 and a third at 0.9995 (within 1e-3, outside 1e-4).
+    assert action_saturation(buffer, newest_episodes=1, tolerance=1e-3).bound_share == pytest.approx(3 / 5)
+    assert action_saturation(buffer, newest_episodes=1, tolerance=1e-4).bound_share == pytest.approx(2 / 5)
+    assert action_saturation(buffer, newest_episodes=2).bound_share == pytest.approx(3 / 10)
+
+
 def test_bad_input_errors() -> None:
     buffer = filled_buffer([1, 0])
     with pytest.raises(ValueError, match="threshold"):
@@ -156,13 +193,21 @@ def test_bad_input_errors() -> None:
         moved_steps(plain)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="no finished episode"):
         replay_diagnostics(filled_buffer([]))
+    with pytest.raises(ValueError, match="no finished episode"):
+        action_saturation(filled_buffer([]))
+    with pytest.raises(TypeError, match="HerReplayBuffer"):
+        action_saturation(plain)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="tolerance"):
+        action_saturation(buffer, tolerance=1.0)
+    with pytest.raises(ValueError, match="newest_episodes"):
+        action_saturation(buffer, newest_episodes=0)
 
 
 def test_script_writes_table_json_and_plot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
     script = load_benchmark("replay_diagnostics")
     buffers = {
         "Env_cai_s0": filled_buffer([0, 3, 1, 0], prioritization="rank", score_fn=lambda o: o[:, 1]),
-        "Env_her_s0": filled_buffer([0, 3, 1, 0], cls=HerReplayBuffer),
+        "Env_her_s0": filled_buffer([0, 3, 1, 0], cls=HerReplayBuffer, action_fn=_action),
     }
     for name, buffer in buffers.items():
         (tmp_path / name / "checkpoint").mkdir(parents=True)
@@ -180,5 +225,10 @@ def test_script_writes_table_json_and_plot(tmp_path: Path, monkeypatch: pytest.M
         assert written[name]["episodes_done"] == 4
         for key, value in expected.items():
             assert written[name][key] == pytest.approx(value, nan_ok=True), key
+        for prefix, newest in (("actions_", None), ("newest_actions_", script.NEWEST_EPISODES)):
+            for key, value in action_saturation(buffer, newest_episodes=newest).as_dict().items():
+                assert written[name][prefix + key] == pytest.approx(value), prefix + key
+    # Env_her_s0's even episodes 0 and 2 have 3 of 5 actions at a bound, the odd ones none.
+    assert written["Env_her_s0"]["actions_bound_share"] == pytest.approx(6 / 20)
     assert out_png.stat().st_size > 1000
     assert "| Env_her_s0 | 4 | 0.200 | 0.200 | 1.0× |" in capsys.readouterr().out
