@@ -15,9 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
+from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization
+
+from sb3_cai.replay_diagnostics import action_saturation
 
 RESULT_FIELDS = ("episode", "timesteps", "success_rate", "mean_return", "wall_time_s")
 
@@ -169,11 +173,24 @@ class EpisodeEvalCallback(BaseCallback):
         self.logger.record("eval/success_rate", success_rate)
         self.logger.record("eval/mean_reward", mean_return)
         self.logger.record("eval/train_episodes", self.episodes_done)
+        self._record_action_saturation()
         self.logger.dump(self.num_timesteps)
         if self.verbose:
             print(f"episode {self.episodes_done}: success rate {success_rate:.3f}, mean return {mean_return:.2f}")
         self._write()
         return row
+
+    def _record_action_saturation(self) -> None:
+        """Log how many of the executed actions of the newest ``eval_every`` episodes sit at the action bounds (a
+        saturated DDPG actor, see :func:`sb3_cai.replay_diagnostics.action_saturation`); HER buffers, Box actions only."""
+        buffer = getattr(self.model, "replay_buffer", None)
+        if not isinstance(buffer, HerReplayBuffer) or not isinstance(self.model.action_space, spaces.Box):
+            return
+        if not np.any(buffer.ep_length > 0):
+            return
+        saturation = action_saturation(buffer, newest_episodes=self.eval_every)
+        self.logger.record("rollout/action_bound_share", saturation.bound_share)
+        self.logger.record("rollout/mean_abs_action", saturation.mean_abs_action)
 
     def _write(self) -> None:
         if self.results_path is None:

@@ -12,9 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import TINY_RUN_OVERRIDES
+from stable_baselines3.common.save_util import load_from_pkl
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_cai import cli
+from sb3_cai.replay_diagnostics import action_saturation
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "OneDSlide-v0"
@@ -31,7 +33,13 @@ SB3_TAGS = {
     "train/learning_rate",
     "time/fps",
 }
-EVAL_TAGS = {"eval/success_rate", "eval/mean_reward", "eval/train_episodes"}
+EVAL_TAGS = {
+    "eval/success_rate",
+    "eval/mean_reward",
+    "eval/train_episodes",
+    "rollout/action_bound_share",
+    "rollout/mean_abs_action",
+}
 EXPLORATION_TAGS = {"cai/active_action_share", "cai/random_action_share"}
 ROUND_TAGS = {
     "cai/model_nll",
@@ -133,13 +141,21 @@ def test_round_tags_come_once_per_round(cai_all_events: EventAccumulator) -> Non
 
 
 def test_her_run_logs_no_model_tags(tmp_path: Path) -> None:
-    events = _train(tmp_path, "her", 8)
+    events = _train(tmp_path, "her", 20)
     scalars = set(events.Tags()["scalars"])
     assert {tag for tag in scalars if tag.startswith("cai/")} == EXPLORATION_TAGS  # random ε only
     assert events.Tags()["histograms"] == []
     assert (values(events, "cai/active_action_share") == 0).all()
     random_share = values(events, "cai/random_action_share")
     assert 0.1 < random_share.mean() < 0.5  # random ε 0.3 after warm-up
+    # The last evaluation runs in the callback of episode 20's final step, before SB3 stores that step: its action
+    # figures are those of the 10 newest finished episodes then, episodes 10-19 (rows 270-569 of the one-env buffer).
+    buffer = load_from_pkl(tmp_path / "her" / "checkpoint" / "replay_buffer.pkl")
+    executed = np.abs(buffer.actions[9 * 30 : 19 * 30, 0].astype(np.float64))
+    assert values(events, "rollout/action_bound_share")[-1] == pytest.approx(np.mean(executed >= 1 - 1e-3))
+    assert values(events, "rollout/mean_abs_action")[-1] == pytest.approx(executed.mean())
+    saturation = action_saturation(buffer, newest_episodes=10)
+    assert 0 < saturation.mean_abs_action <= 1 and saturation.n_transitions == 10 * 30
 
 
 def test_every_tag_is_documented() -> None:
