@@ -94,6 +94,10 @@ class CAIModelTrainingCallback(BaseCallback):
         ``patience`` checks. Off by default (the paper trains the full round); see ``docs/performance.md``
     :param validation_size: transitions in the validation slice
     :param validation_every: minibatches between validation checks
+    :param validate_first: with early stopping, also evaluate the validation NLL before a round's first minibatch
+        and count the first check against it, so that a round whose (warm-started) model is already as good as it
+        gets stops after ``patience`` checks instead of ``patience + 1`` (without it, the first check always improves
+        on "no value yet")
     :param patience: checks without improvement before stopping
     :param min_delta: improvement of the validation NLL that counts
     :param holdout_every: with early stopping, every ``holdout_every``-th finished episode is held out of training
@@ -129,6 +133,7 @@ class CAIModelTrainingCallback(BaseCallback):
         early_stopping: bool = False,
         validation_size: int = 5_000,
         validation_every: int = 1_000,
+        validate_first: bool = False,
         patience: int = 2,
         min_delta: float = 0.01,
         holdout_every: int = 20,
@@ -161,6 +166,7 @@ class CAIModelTrainingCallback(BaseCallback):
         self.early_stopping = early_stopping
         self.validation_size = int(validation_size)
         self.validation_every = int(validation_every)
+        self.validate_first = bool(validate_first)
         self.patience = int(patience)
         self.min_delta = float(min_delta)
         if holdout_every < 2:
@@ -379,6 +385,9 @@ class CAIModelTrainingCallback(BaseCallback):
         best, bad_checks, done = np.inf, 0, 0
         result: dict[str, float] = {}
         val_result: dict[str, float] = {}
+        if self.validate_first:
+            val_result = self.trainer.evaluate(*val)
+            best = val_result["nll"]
         while done < n_batches:
             chunk = min(self.validation_every, n_batches - done)
             size = chunk * batch

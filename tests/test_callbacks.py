@@ -297,6 +297,37 @@ def test_early_stopping_holds_out_and_stops(n_batches: int) -> None:
     assert np.isfinite(metrics["val_nll"]) and np.isfinite(metrics["val_mse"])
 
 
+@pytest.mark.parametrize("patience", [1, 3])
+def test_validate_first_counts_the_first_check_against_the_model_before_the_round(patience: int) -> None:
+    schedule = tiny_schedule(phases=[(0, 200, 0.0), (8, 200, 0.25)])
+    n_batches = {}
+    for validate_first in (False, True):
+        training = fixed_scorer_callback(
+            schedule=schedule,
+            early_stopping=True,
+            validation_every=10,
+            validate_first=validate_first,
+            patience=patience,
+            min_delta=1e9,  # no check ever improves by this much
+            holdout_every=3,
+        )
+        model = make_ddpg(make_vec_env())
+        model.learn(14 * MAX_STEPS, callback=training)
+        n_batches[validate_first] = training.last_round_metrics["n_batches"]
+        assert np.isfinite(training.last_round_metrics["val_nll"])
+    # Without it the first check improves on inf, then `patience` bad checks; with it every check is a bad one.
+    assert n_batches == {False: 10 * (patience + 1), True: 10 * patience}
+
+
+def test_validate_first_is_a_config_key() -> None:
+    from sb3_cai.config import parse_overrides
+    from sb3_cai.presets import make_config, training_callback_kwargs
+
+    assert training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))["validate_first"] is False
+    config = make_config("cai-prio", "FetchPush-v4", parse_overrides(["cai.early_stopping=true", "cai.validate_first=true"]))
+    assert CAIModelTrainingCallback(**training_callback_kwargs(config)).validate_first is True
+
+
 # ---------------------------------------------------------------------------------------------------- logging
 
 

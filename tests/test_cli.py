@@ -241,6 +241,7 @@ def _has_wrapper(env: Any, wrapper: type) -> bool:
         (["--set", "cai.rescore_newest_only=many"], "cai.rescore_newest_only"),
         (["--set", "cai.activation=sigmoidish"], "cai.activation"),
         (["--set", "cai.validation_every=0"], "cai.validation_every=0 is out of range"),
+        (["--set", "cai.validate_first=1"], "cai.validate_first' expects true/false"),
         (["--set", "cai.min_delta=-0.5"], "cai.min_delta=-0.5 is out of range"),
         (["--set", "noequals"], "noequals"),
     ],
@@ -384,7 +385,7 @@ def test_resume_of_a_run_saved_before_new_keys(
     """A config.yaml written by an older sb3-cai lacks keys added since: they take their defaults, the rest is kept."""
     run_dir = copy_run(trained_run, tmp_path)
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    for key in ("validation_every", "validation_size", "patience", "min_delta"):
+    for key in ("validation_every", "validation_size", "patience", "min_delta", "validate_first"):
         del saved["cai"][key]
     saved["cai"]["n_actions"] = 6  # a saved value that differs from the default must survive
     (run_dir / "config.yaml").write_text(yaml.safe_dump(saved))
@@ -400,6 +401,7 @@ def test_resume_of_a_run_saved_before_new_keys(
     assert code == 0, err
     assert seen["config"]["cai"]["validation_every"] == 1_000 and seen["config"]["cai"]["patience"] == 2
     assert seen["callback"].validation_every == 1_000 and seen["callback"].n_actions == 6
+    assert seen["callback"].validate_first is False  # runs from before the key keep their behaviour
     assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 25
 
 
