@@ -353,8 +353,12 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     ]
     for preset, entry in summary["presets"].items():
         trained = [s["episodes_trained"] for s in entry["seeds"].values()]
+        # A range while the seeds stand at different episodes (a study still running), else the one number.
+        episodes = fmt(float(min(trained)) if trained else None)
+        if trained and max(trained) != min(trained):
+            episodes = f"{fmt(float(min(trained)))}–{fmt(float(max(trained)))}"
         lines.append(
-            f"| {preset} | {len(entry['seeds'])} | {fmt(float(min(trained)) if trained else None)} | "
+            f"| {preset} | {len(entry['seeds'])} | {episodes} | "
             f"{fmt(entry['mean_final_success'])} | {fmt(entry['median_episodes_to_50'])} | "
             f"{fmt(entry['median_episodes_to_80'])} | {fmt(entry['median_wall_s'])} | "
             f"{fmt(entry['mean_online_roc_auc'])} / {fmt(entry['mean_online_ap'])} | "

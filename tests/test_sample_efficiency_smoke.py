@@ -64,3 +64,29 @@ def test_a_run_in_progress_is_not_restarted_by_a_second_runner(tmp_path: Path) -
     assert bench.claim_run(lock) is None
     assert lock.read_text() == str(os.getpid())
     lock.unlink()
+
+
+def test_summary_table_shows_the_range_of_episodes_while_seeds_differ() -> None:
+    script = load_benchmark("sample_efficiency")
+    seed = dict.fromkeys(("final_success", "episodes_to_50", "episodes_to_80"), None)
+    entry = dict.fromkeys(
+        (
+            "mean_final_success",
+            "median_episodes_to_50",
+            "median_episodes_to_80",
+            "median_wall_s",
+            "mean_online_roc_auc",
+            "mean_online_ap",
+            "mean_top10_priority_mass",
+        ),
+        None,
+    )
+    summary = {
+        "env": "E",
+        "presets": {
+            "her": {**entry, "seeds": {"0": {**seed, "episodes_trained": 10000}, "1": {**seed, "episodes_trained": 10000}}},
+            "cai": {**entry, "seeds": {"0": {**seed, "episodes_trained": 5600}, "1": {**seed, "episodes_trained": 400}}},
+        },
+    }
+    table = script.summary_markdown(summary)
+    assert "| her | 2 | 10000 |" in table and "| cai | 2 | 400–5600 |" in table
