@@ -110,6 +110,11 @@ def _finished_episodes(buffer: HerReplayBuffer) -> tuple[np.ndarray, np.ndarray,
     return start_rows, env_indices, lengths, np.full(start_rows.shape[0], np.nan)
 
 
+def _episode_ages(buffer: HerReplayBuffer, start_rows: np.ndarray) -> np.ndarray:
+    """Rows written since each episode started (itself included): 1 for the newest, larger for older ones."""
+    return (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1
+
+
 def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, with_scores: bool = True) -> ReplayDiagnostics:
     """
     Measure how the buffer's sampling distribution relates to the steps in which the achieved goal moved.
@@ -134,7 +139,7 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
     if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
         priorities = np.asarray(buffer.episode_priorities(), dtype=np.float64)
     replay_share = float(np.sum(priorities * moved_counts / lengths))
-    ages = (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1  # rows written since each episode started (itself included)
+    ages = _episode_ages(buffer, start_rows)
     top = np.argsort(-priorities, kind="stable")[:10]
     scored = ~np.isnan(scores)
     spearman = auc = float("nan")
@@ -212,8 +217,7 @@ def action_saturation(
     if start_rows.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
     if newest_episodes is not None:
-        ages = (buffer.pos - 1 - start_rows) % buffer.buffer_size
-        keep = np.argsort(ages, kind="stable")[:newest_episodes]
+        keep = np.argsort(_episode_ages(buffer, start_rows), kind="stable")[:newest_episodes]
         start_rows, env_indices, lengths = start_rows[keep], env_indices[keep], lengths[keep]
     rows, cols = episode_cells(start_rows, env_indices, lengths, buffer.buffer_size)
     actions = np.abs(buffer.actions[rows, cols].astype(np.float64))
