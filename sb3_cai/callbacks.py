@@ -251,7 +251,7 @@ class CAIModelTrainingCallback(BaseCallback):
             kwargs = {"lr": self.learning_rate, "batch_size": self.schedule.batch_size, **self.trainer_kwargs}
             self.trainer = CAIModelTrainer(self.cai_model, device=self.device, seed=self.seed, **kwargs)
             if self._pending_optimizer_state is not None:
-                self.trainer.optimizer.load_state_dict(self._pending_optimizer_state)
+                self.trainer.load_optimizer_state(self._pending_optimizer_state)
         self._pending_optimizer_state = None
 
     def _init_callback(self) -> None:

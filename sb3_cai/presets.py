@@ -27,6 +27,7 @@ import math
 from typing import Any
 
 from sb3_cai.config import Config, ConfigError, deep_update
+from sb3_cai.influence.trainer import PRECISIONS
 
 #: The default model-training schedule of the paper (spec §3): ``[first_episode, n_minibatches, recent_fraction]``
 #: per phase; training stops at ``schedule_end``.
@@ -92,6 +93,8 @@ BASE_CONFIG: Config = {
         "max_var": 200.0,
         "model_lr": 8e-4,
         "model_batch_size": 500,
+        "model_precision": "float32",
+        "model_fused_adam": False,
         "train_every": 100,
         "first_round": 200,
         "schedule": copy.deepcopy(PAPER_SCHEDULE),
@@ -256,6 +259,7 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
         "patience": cai["patience"],
         "min_delta": cai["min_delta"],
         "rescore_newest_only": cai["rescore_newest_only"],
+        "trainer_kwargs": {"precision": cai["model_precision"], "fused": cai["model_fused_adam"]},
     }
 
 
@@ -356,6 +360,7 @@ def validate_config(config: Config) -> None:
         ("cai.max_var", config["cai"]["max_var"] > config["cai"]["min_var"]),
         ("cai.model_lr", config["cai"]["model_lr"] > 0),
         ("cai.model_batch_size", config["cai"]["model_batch_size"] >= 1),
+        ("cai.model_precision", config["cai"]["model_precision"] in PRECISIONS),
         ("cai.train_every", config["cai"]["train_every"] >= 1),
         ("cai.first_round", config["cai"]["first_round"] >= 1),
         ("cai.schedule_end", config["cai"]["schedule_end"] is None or config["cai"]["schedule_end"] >= 0),

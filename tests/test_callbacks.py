@@ -328,6 +328,25 @@ def test_validate_first_is_a_config_key() -> None:
     assert CAIModelTrainingCallback(**training_callback_kwargs(config)).validate_first is True
 
 
+def test_model_precision_and_fused_adam_are_config_keys_that_reach_the_trainer() -> None:
+    from sb3_cai.config import ConfigError, parse_overrides
+    from sb3_cai.presets import make_config, training_callback_kwargs
+
+    default = training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))["trainer_kwargs"]
+    assert default == {"precision": "float32", "fused": False}
+    overrides = parse_overrides(["cai.model_precision=bfloat16", "cai.model_fused_adam=true"])
+    config = make_config("cai-prio", "FetchPush-v4", overrides)
+    trainer_kwargs = training_callback_kwargs(config)["trainer_kwargs"]
+    assert trainer_kwargs == {"precision": "bfloat16", "fused": True}
+    training = fixed_scorer_callback(trainer_kwargs=trainer_kwargs)
+    make_ddpg(make_vec_env()).learn(14 * MAX_STEPS, callback=training)
+    assert training.trainer is not None and training.n_rounds >= 1
+    assert training.trainer.precision == "bfloat16" and training.trainer.optimizer.param_groups[0]["fused"] is True
+    assert np.isfinite(training.last_round_metrics["model_nll"])
+    with pytest.raises(ConfigError, match=r"cai\.model_precision"):
+        make_config("cai-prio", "FetchPush-v4", parse_overrides(["cai.model_precision=float16"]))
+
+
 # ---------------------------------------------------------------------------------------------------- logging
 
 

@@ -124,6 +124,67 @@ def test_bad_input_raises() -> None:
         trainer.fit_replay_buffer(object(), 1, recent_fraction=1.5)
 
 
+def test_fused_adam_is_the_same_update_up_to_rounding() -> None:
+    data = synthetic(2000, seed=4)
+    base = small_model()
+    states = {}
+    for fused in (False, True):
+        model = copy.deepcopy(base)
+        trainer = CAIModelTrainer(model, lr=3e-3, batch_size=128, seed=0, fused=fused)
+        assert trainer.fused is fused and trainer.optimizer.param_groups[0]["fused"] is (True if fused else None)
+        trainer.fit(*data, n_batches=100)
+        states[fused] = model.state_dict()
+    for key, value in states[False].items():
+        assert th.allclose(value, states[True][key], rtol=1e-4, atol=1e-5), key
+    moved = max(float((states[False][k] - base.state_dict()[k]).abs().max()) for k in states[False])
+    assert moved > 1e-2  # the weights did move: the comparison is not between two untrained models
+    assert CAIModelTrainer(small_model(), fused=None).fused is sb3_cai.influence.supports_fused_adam(th.device("cpu"))
+
+
+def test_bfloat16_training_reaches_the_true_models_nll() -> None:
+    """Autocast changes the arithmetic of the forward pass, not what is learnt: the same closed-form NLL is reached."""
+    model = small_model()
+    trainer = CAIModelTrainer(model, lr=3e-3, batch_size=256, seed=0, precision="bfloat16", fused=True)
+    metrics = trainer.fit(*synthetic(4000, seed=0), n_batches=400)
+    assert all(p.dtype == th.float32 for p in model.parameters())
+    assert all(s.dtype == th.float32 for state in trainer.optimizer.state.values() for s in state.values() if s.ndim)
+    obs, actions, delta = synthetic(20_000, seed=1)
+    residual = delta[:, 0] - (0.8 * obs[:, 0] - 0.5 * actions[:, 0])
+    true_nll = float(np.mean(0.5 * (residual**2 / NOISE_STD**2 + math.log(2 * math.pi * NOISE_STD**2))))
+    test = trainer.evaluate(obs, actions, delta)
+    assert true_nll - 0.01 < test["nll"] < true_nll + 0.04, (test, true_nll)
+    assert math.isfinite(metrics["nll"])
+
+
+def test_bfloat16_runs_the_matrix_products_in_bfloat16() -> None:
+    """The forward pass of a bfloat16 trainer really is autocast: its first layer's output is bfloat16."""
+    model = small_model()
+    seen: list[th.dtype] = []
+    model.hidden[0].register_forward_hook(lambda _m, _i, out: seen.append(out.dtype))
+    CAIModelTrainer(model, batch_size=32, seed=0, precision="bfloat16").fit(*synthetic(100, seed=0), n_batches=1)
+    CAIModelTrainer(model, batch_size=32, seed=0).fit(*synthetic(100, seed=0), n_batches=1)
+    assert seen == [th.bfloat16, th.float32]
+
+
+def test_optimizer_state_keeps_the_trainers_fused_choice() -> None:
+    data = synthetic(300, seed=0)
+    plain = CAIModelTrainer(small_model(), batch_size=32, seed=0)
+    plain.fit(*data, n_batches=3)
+    fused = CAIModelTrainer(small_model(), batch_size=32, seed=0, fused=True)
+    fused.load_optimizer_state(plain.optimizer.state_dict())
+    assert fused.optimizer.param_groups[0]["fused"] is True
+    assert int(fused.optimizer.state[next(iter(fused.model.parameters()))]["step"]) == 3
+    fused.fit(*data, n_batches=2)
+    assert int(fused.optimizer.state[next(iter(fused.model.parameters()))]["step"]) == 5
+
+
+def test_bad_precision_raises() -> None:
+    with pytest.raises(ValueError, match="precision must be one of"):
+        CAIModelTrainer(small_model(), precision="float16")
+    with pytest.raises(ValueError, match="float32 model"):
+        CAIModelTrainer(small_model().double(), precision="bfloat16")
+
+
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
 def test_cuda() -> None:
     model = small_model()

@@ -8,10 +8,11 @@ from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_tra
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, cai_from_gaussians, gaussian_entropy, kl_to_mixture
 from sb3_cai.influence.model import CAIModel, gaussian_nll
 from sb3_cai.influence.scorer import CAIScorer
-from sb3_cai.influence.trainer import CAIModelTrainer
+from sb3_cai.influence.trainer import PRECISIONS, CAIModelTrainer, supports_fused_adam
 
 __all__ = [
     "KL_APPROXIMATIONS",
+    "PRECISIONS",
     "CAIModel",
     "CAIModelTrainer",
     "CAIScorer",
@@ -21,5 +22,6 @@ __all__ = [
     "gaussian_nll",
     "kl_to_mixture",
     "newest_episode_transition_indices",
+    "supports_fused_adam",
     "valid_transition_indices",
 ]

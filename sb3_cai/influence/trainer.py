@@ -16,6 +16,19 @@ _EVAL_BATCH = 16_384
 
 IndexSampler = Callable[[int], np.ndarray]
 
+#: Arithmetic of the training forward pass: ``"float32"`` (the paper), or ``"bfloat16"`` (autocast: matrix products in
+#: bfloat16 with float32 weights, optimizer state and loss).
+PRECISIONS = ("float32", "bfloat16")
+
+
+def supports_fused_adam(device: th.device) -> bool:
+    """
+    Whether ``torch.optim.Adam(fused=True)`` runs on ``device`` (CPU and CUDA in the torch versions sb3-cai supports).
+
+    :param device: Device of the parameters.
+    """
+    return device.type in ("cpu", "cuda")
+
 
 def _as_2d(name: str, array: np.ndarray, width: int | None) -> np.ndarray:
     array = np.asarray(array)
@@ -46,6 +59,14 @@ class CAIModelTrainer:
     :param seed: Seed of the minibatch sampler.
     :param logger: Optional object with ``record(key, value)`` (e.g. an SB3 ``Logger``); each round records
         ``cai_model/nll``, ``cai_model/mse`` and ``cai_model/n_updates``.
+    :param precision: ``"float32"`` (default, the paper) or ``"bfloat16"``: the training forward and backward pass run
+        under ``torch.autocast`` with bfloat16 matrix products (on CPUs with AMX or AVX-512 BF16, and on recent GPUs,
+        much faster) while weights, Adam state, the Gaussian NLL and :meth:`evaluate` stay float32. Scoring is not
+        affected (the scorer always runs the float32 weights). Needs a float32 model.
+    :param fused: Use Adam's fused implementation: the same update in one kernel per step instead of several per
+        parameter (on CPU about 10 % of a 4 × 256 minibatch of 500), equal to the default implementation up to float32
+        rounding, not bit for bit. Off by default so that earlier runs repeat exactly; ``None`` picks it where
+        supported (:func:`supports_fused_adam`).
     """
 
     def __init__(
@@ -57,7 +78,11 @@ class CAIModelTrainer:
         device: th.device | str | None = None,
         seed: int | None = None,
         logger: Any | None = None,
+        precision: str = "float32",
+        fused: bool | None = False,
     ) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
             raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
         if lr <= 0:
@@ -70,14 +95,39 @@ class CAIModelTrainer:
             raise ValueError("model has no parameters to train")
         self.device = params[0].device
         self.dtype = params[0].dtype
+        if precision == "bfloat16" and self.dtype != th.float32:
+            raise ValueError(f"precision='bfloat16' trains a float32 model under autocast, but the model is {self.dtype}")
+        self.precision = precision
+        self.fused = supports_fused_adam(self.device) if fused is None else bool(fused)
         self.batch_size = int(batch_size)
-        self.optimizer = th.optim.Adam(params, lr=lr, betas=betas)
+        self.optimizer = th.optim.Adam(params, lr=lr, betas=betas, fused=self.fused or None)
         self.logger = logger
         self.n_updates = 0
         self._rng = np.random.default_rng(seed)
         self.obs_dim: int = int(model.obs_dim)  # type: ignore[arg-type]
         self.action_dim: int = int(model.action_dim)  # type: ignore[arg-type]
         self.target_scale = float(getattr(model, "target_scale", 1.0))
+
+    def load_optimizer_state(self, state: dict[str, Any]) -> None:
+        """
+        Restore Adam's state (e.g. from a checkpoint) and keep this trainer's choice of the fused implementation: a
+        state dict carries the flag of the optimizer that wrote it.
+
+        :param state: ``optimizer.state_dict()`` of an Adam over the same parameters.
+        """
+        self.optimizer.load_state_dict(state)
+        for group in self.optimizer.param_groups:
+            group["fused"] = self.fused or None
+            if self.fused:
+                group["foreach"] = None
+
+    def _forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The model's ``(mean, var)`` in float32, computed under autocast when training in bfloat16."""
+        if self.precision == "float32":
+            return self.model(obs, actions)
+        with th.autocast(device_type=self.device.type, dtype=th.bfloat16):
+            mean, var = self.model(obs, actions)
+        return mean.float(), var.float()
 
     def _tensors(self, obs: np.ndarray, actions: np.ndarray, delta_goal: np.ndarray) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         obs = _as_2d("obs", obs, self.obs_dim)
@@ -173,7 +223,7 @@ class CAIModelTrainer:
         with module_mode(self.model, True):
             for _ in range(int(n_batches)):
                 index = th.as_tensor(sample(batch_size), device=self.device)
-                mean, var = self.model(obs[index], actions[index])
+                mean, var = self._forward(obs[index], actions[index])
                 loss = gaussian_nll(mean, var, target[index])
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
