@@ -16,11 +16,12 @@ state and loss). This script measures both sides of that choice:
 
 Data: ``--run DIR`` reads the checkpointed replay buffer (``DIR/checkpoint/replay_buffer.pkl``) and the model
 architecture (``DIR/checkpoint/cai_model.pt``) of an ``sb3-cai train`` run with a CAI preset; without it (and with
-``--smoke``) a synthetic set in which the action moves the target only where the first observation feature is
-positive. Examples::
+``--smoke``) a synthetic set of FetchPush's sizes in which the action moves the target only where the first
+observation feature is positive (the RL model, 4 × 256 Tanh, either way). Examples::
 
     python benchmarks/bench_model_training.py --run results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_cai-prio-es_s0 \\
         --json results/performance/model_training.json
+    python benchmarks/bench_model_training.py --no-quality   # speed only, synthetic data, about a minute
     python benchmarks/bench_model_training.py --smoke        # seconds; run by the test suite
 """
 
@@ -93,7 +94,8 @@ def load_run(run_dir: Path) -> Dataset:
 
 def synthetic_data(n_episodes: int, seed: int = 0, horizon: int = 20) -> Dataset:
     """
-    A set with known influence: ``Δ = a[:2] · 0.02`` where ``obs[0] > 0`` (plus noise), pure noise elsewhere.
+    A set with known influence and FetchPush's sizes (25 observation, 4 action, 3 target dimensions):
+    ``Δ = 0.02 · a[:3]`` where ``obs[0] > 0`` (plus noise), pure noise elsewhere.
 
     :param n_episodes: Episodes of ``horizon`` steps.
     :param seed: Data seed.
@@ -101,12 +103,12 @@ def synthetic_data(n_episodes: int, seed: int = 0, horizon: int = 20) -> Dataset
     """
     rng = np.random.default_rng(seed)
     n = n_episodes * horizon
-    obs = rng.normal(size=(n, 10)).astype(np.float32)
+    obs = rng.normal(size=(n, 25)).astype(np.float32)
     actions = rng.uniform(-1, 1, size=(n, 4)).astype(np.float32)
     influence = obs[:, 0] > 0
-    delta = (rng.normal(scale=1e-4, size=(n, 2)) + influence[:, None] * 0.02 * actions[:, :2]).astype(np.float32)
+    delta = (rng.normal(scale=1e-4, size=(n, 3)) + influence[:, None] * 0.02 * actions[:, :3]).astype(np.float32)
     moved = np.linalg.norm(delta, axis=1) >= MOVED_THRESHOLD
-    kwargs = CAIModel(obs_dim=10, action_dim=4, target_dim=2, target_scale=50.0).get_constructor_kwargs()
+    kwargs = CAIModel(obs_dim=25, action_dim=4, target_dim=3, target_scale=50.0).get_constructor_kwargs()
     return Dataset(obs, actions, delta, moved, np.repeat(np.arange(n_episodes), horizon), kwargs)
 
 

@@ -28,7 +28,7 @@ def test_smoke_report_compares_the_variants(tmp_path: Path) -> None:
 def test_synthetic_labels_are_the_moved_steps() -> None:
     bench = load_benchmark("bench_model_training")
     data = bench.synthetic_data(50, seed=1)
-    assert data.obs.shape == (1000, 10) and data.n_episodes == 50
+    assert data.obs.shape == (1000, 25) and data.delta.shape == (1000, 3) and data.n_episodes == 50
     # Where obs[0] <= 0 only the 1e-4 noise moves the target (below the 1 mm threshold except in the far tail).
     assert data.moved[data.obs[:, 0] <= 0].mean() < 0.01
     assert data.moved[data.obs[:, 0] > 0].mean() > 0.9
