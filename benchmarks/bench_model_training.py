@@ -21,7 +21,7 @@ observation feature is positive (the RL model, 4 × 256 Tanh, either way). Examp
 
     python benchmarks/bench_model_training.py --run results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_cai-prio-es_s0 \\
         --json results/performance/model_training.json
-    python benchmarks/bench_model_training.py --no-quality   # speed only, synthetic data, about a minute
+    python benchmarks/bench_model_training.py --no-quality --profile bfloat16-fused   # speed only, synthetic data
     python benchmarks/bench_model_training.py --smoke        # seconds; run by the test suite
 """
 
@@ -145,6 +145,27 @@ def measure_speed(data: Dataset, batches: int, repeats: int, batch_size: int) ->
     }
 
 
+def profile_variant(data: Dataset, name: str, batches: int, batch_size: int, rows: int = 15) -> str:
+    """
+    Torch profiler table (self CPU time per operator) of ``batches`` minibatches of one variant.
+
+    :param data: Training data.
+    :param name: A name of :data:`VARIANTS`.
+    :param batches: Profiled minibatches (after 10 untimed ones).
+    :param batch_size: Minibatch size.
+    :param rows: Operators listed.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    _, precision, fused = next(v for v in VARIANTS if v[0] == name)
+    trainer = make_trainer(data, precision, fused, 0, batch_size)
+    arrays = (data.obs, data.actions, data.delta)
+    trainer.fit(*arrays, 10)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        trainer.fit(*arrays, batches)
+    return str(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows))
+
+
 def measure_quality(
     data: Dataset, batches: int, batch_size: int, score_episodes: int, n_actions: int
 ) -> dict[str, dict[str, Any]]:
@@ -226,6 +247,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--score-episodes", type=int, default=2_000, help="newest episodes of the priority comparison")
     parser.add_argument("--n-actions", type=int, default=32, help="K of the scorer")
     parser.add_argument("--no-quality", action="store_true", help="speed only")
+    parser.add_argument("--profile", choices=[name for name, _, _ in VARIANTS], help="also print an operator profile")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds")
     parser.add_argument("--json", type=Path, help="write the report here")
     args = parser.parse_args(argv)
@@ -246,6 +268,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         report["quality_batches"] = args.batches
         report["quality"] = measure_quality(data, args.batches, args.batch_size, args.score_episodes, args.n_actions)
     print(format_report(report))
+    if args.profile:
+        print(f"\nprofile of {args.speed_batches} minibatches, {args.profile}:")
+        print(profile_variant(data, args.profile, args.speed_batches, args.batch_size))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))

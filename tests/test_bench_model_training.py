@@ -9,7 +9,7 @@ from helpers import load_benchmark
 
 def test_smoke_report_compares_the_variants(tmp_path: Path) -> None:
     bench = load_benchmark("bench_model_training")
-    report = bench.main(["--smoke", "--json", str(tmp_path / "report.json")])
+    report = bench.main(["--smoke", "--json", str(tmp_path / "report.json"), "--profile", "bfloat16-fused"])
     assert json.loads((tmp_path / "report.json").read_text())["speed"].keys() == report["speed"].keys()
     speed = report["speed"]
     assert set(speed) == {"float32", "float32-fused", "bfloat16-fused"}
@@ -32,3 +32,9 @@ def test_synthetic_labels_are_the_moved_steps() -> None:
     # Where obs[0] <= 0 only the 1e-4 noise moves the target (below the 1 mm threshold except in the far tail).
     assert data.moved[data.obs[:, 0] <= 0].mean() < 0.01
     assert data.moved[data.obs[:, 0] > 0].mean() > 0.9
+
+
+def test_profile_lists_the_matrix_products() -> None:
+    bench = load_benchmark("bench_model_training")
+    table = bench.profile_variant(bench.synthetic_data(10), "float32", batches=3, batch_size=32)
+    assert "aten::addmm" in table or "aten::mm" in table
