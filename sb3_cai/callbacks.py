@@ -11,6 +11,7 @@ Both work with their defaults in one list, ``callback=[CAIModelTrainingCallback(
 the exploration callback finds the scorer on ``model.replay_buffer.score_fn`` once the first round has attached it.
 """
 
+import copy
 import os
 import time
 from collections import deque
@@ -72,7 +73,8 @@ class CAIModelTrainingCallback(BaseCallback):
     when stored, and :class:`ActiveExplorationCallback` finds it there. Before it, the buffer samples uniformly.
 
     Logged under ``cai/`` (SB3 logger, so TensorBoard shows them): ``model_nll``, ``model_mse`` (train),
-    ``val_nll``/``val_mse`` (with early stopping), ``n_batches``, ``round``, ``episodes``, ``train_seconds``,
+    ``val_nll``/``val_mse`` (with early stopping), ``last_val_nll``/``kept_batches``/``model_unchanged`` (with
+    ``restore_best``), ``n_batches``, ``round``, ``episodes``, ``train_seconds``,
     ``rescore_seconds``, ``n_rescored``, ``score_mean``/``score_p50``/``score_p90``/``score_p99``/``score_max``,
     ``priority_top1pct_share`` (sampling mass of the top 1 % episodes), ``roc_auc``/``average_precision`` (where infos
     carry ``label_key``), and TensorBoard histograms ``score_hist``/``priority_hist``.
@@ -99,6 +101,11 @@ class CAIModelTrainingCallback(BaseCallback):
         gets stops after ``patience`` checks instead of ``patience + 1`` (without it, the first check always improves
         on "no value yet")
     :param patience: checks without improvement before stopping
+    :param restore_best: with early stopping, end a round with the weights (and BatchNorm statistics) of its best
+        validation check instead of the last ones. With ``validate_first`` the best can be the model before the round:
+        the round then leaves the model unchanged and the buffer is not rescored (its scores are that model's
+        already; the round's ``model_unchanged`` metric is 1). Off by default (the runs measured before kept the last
+        weights)
     :param min_delta: improvement of the validation NLL that counts
     :param holdout_every: with early stopping, every ``holdout_every``-th finished episode is held out of training
         (for good, so that the validation NLL measures generalization); 20 keeps 5 % of the data aside
@@ -135,6 +142,7 @@ class CAIModelTrainingCallback(BaseCallback):
         validation_every: int = 1_000,
         validate_first: bool = False,
         patience: int = 2,
+        restore_best: bool = False,
         min_delta: float = 0.01,
         holdout_every: int = 20,
         rescore_newest_only: int | None = None,
@@ -168,6 +176,7 @@ class CAIModelTrainingCallback(BaseCallback):
         self.validation_every = int(validation_every)
         self.validate_first = bool(validate_first)
         self.patience = int(patience)
+        self.restore_best = bool(restore_best)
         self.min_delta = float(min_delta)
         if holdout_every < 2:
             raise ValueError(f"holdout_every must be >= 2, got {holdout_every}")
@@ -313,12 +322,13 @@ class CAIModelTrainingCallback(BaseCallback):
         self.n_rounds += 1
 
         buffer.set_score_fn(self.scorer)
+        unchanged = bool(fit.get("model_unchanged", 0.0)) and self.n_rounds > 1
         full = (
             self.rescore_newest_only is None
             or self.n_rounds == 1
             or self.n_episodes - self.last_full_rescore_episodes >= self.full_rescore_every
         )
-        n_rescored, rescore_seconds = self._timed_rescore(full=full)
+        n_rescored, rescore_seconds = (0, 0.0) if unchanged else self._timed_rescore(full=full)
 
         metrics: dict[str, float] = {
             "round": float(self.n_rounds),
@@ -385,9 +395,14 @@ class CAIModelTrainingCallback(BaseCallback):
         best, bad_checks, done = np.inf, 0, 0
         result: dict[str, float] = {}
         val_result: dict[str, float] = {}
+        best_val: dict[str, float] = {}
+        best_state: dict[str, th.Tensor] | None = None
+        best_done = -1  # minibatches behind the best check (0: the model before the round); -1: no check yet
         if self.validate_first:
-            val_result = self.trainer.evaluate(*val)
-            best = val_result["nll"]
+            val_result = best_val = self.trainer.evaluate(*val)
+            best, best_done = val_result["nll"], 0
+            if self.restore_best:
+                best_state = copy.deepcopy(self.trainer.model.state_dict())
         while done < n_batches:
             chunk = min(self.validation_every, n_batches - done)
             size = chunk * batch
@@ -399,18 +414,31 @@ class CAIModelTrainingCallback(BaseCallback):
             done += chunk
             val_result = self.trainer.evaluate(*val)
             if val_result["nll"] < best - self.min_delta:
-                best, bad_checks = val_result["nll"], 0
+                best, bad_checks, best_val, best_done = val_result["nll"], 0, val_result, done
+                if self.restore_best:
+                    best_state = copy.deepcopy(self.trainer.model.state_dict())
             else:
                 bad_checks += 1
                 if bad_checks >= self.patience:
                     break
-        return {
+        metrics = {
             "model_nll": result["nll"],
             "model_mse": result["mse"],
             "val_nll": val_result["nll"],
             "val_mse": val_result["mse"],
             "n_batches": float(done),
         }
+        if self.restore_best and best_state is not None:
+            if best_done != done:
+                self.trainer.model.load_state_dict(best_state)
+            metrics.update(
+                val_nll=best_val["nll"],
+                val_mse=best_val["mse"],
+                last_val_nll=val_result["nll"],
+                kept_batches=float(best_done),
+                model_unchanged=float(best_done == 0),
+            )
+        return metrics
 
     def _timed_rescore(self, full: bool) -> tuple[int, float]:
         start = time.perf_counter()

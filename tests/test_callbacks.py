@@ -1,5 +1,6 @@
 """Tests of CAIModelTrainingCallback and its schedule: rounds, rescoring, logging, ROC-AUC, save/load/resume."""
 
+import copy
 import json
 import os
 import subprocess
@@ -21,6 +22,7 @@ from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import CAIModelTrainingCallback
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
+from sb3_cai.influence.trainer import CAIModelTrainer
 from sb3_cai.schedule import CAITrainingSchedule, TrainingPhase
 
 REPO = Path(__file__).resolve().parents[1]
@@ -326,6 +328,97 @@ def test_validate_first_is_a_config_key() -> None:
     assert training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))["validate_first"] is False
     config = make_config("cai-prio", "FetchPush-v4", parse_overrides(["cai.early_stopping=true", "cai.validate_first=true"]))
     assert CAIModelTrainingCallback(**training_callback_kwargs(config)).validate_first is True
+    assert training_callback_kwargs(config)["restore_best"] is False
+    config = make_config("cai-prio", "FetchPush-v4", parse_overrides(["cai.early_stopping=true", "cai.restore_best=true"]))
+    assert CAIModelTrainingCallback(**training_callback_kwargs(config)).restore_best is True
+
+
+class ScriptedTrainer(CAIModelTrainer):
+    """A trainer whose validation NLLs follow a script (the same one in every round) and that keeps a copy of the
+    model's state after every training chunk."""
+
+    def __init__(self, model: CAIModel, script: list[float], **kwargs: Any) -> None:
+        super().__init__(model, **kwargs)
+        self.script = script
+        self.checks = 0
+        self.chunk_states: list[dict[str, th.Tensor]] = []
+
+    def evaluate(self, obs: np.ndarray, actions: np.ndarray, delta_goal: np.ndarray) -> dict[str, float]:
+        real = super().evaluate(obs, actions, delta_goal)
+        value = self.script[self.checks % len(self.script)]
+        self.checks += 1
+        return {"nll": value, "mse": real["mse"]}
+
+    def fit(self, obs: np.ndarray, actions: np.ndarray, delta_goal: np.ndarray, n_batches: int) -> dict[str, float]:
+        result = super().fit(obs, actions, delta_goal, n_batches)
+        self.chunk_states.append(copy.deepcopy(self.model.state_dict()))
+        return result
+
+
+def scripted_callback(script: list[float], **kwargs: Any) -> CAIModelTrainingCallback:
+    model = CAIModel(N_BITS, N_BITS, N_BITS, hidden_sizes=(32, 32))
+    scorer = FixedCandidateScorer(model, gym.spaces.Box(-1, 1, (N_BITS,), np.float32), n_actions=8)
+    trainer = ScriptedTrainer(model, script, batch_size=64, seed=0)
+    schedule = tiny_schedule(phases=[(0, 200, 0.0)])
+    return CAIModelTrainingCallback(
+        scorer=scorer, trainer=trainer, schedule=schedule, seed=0, early_stopping=True, validation_every=10,
+        validate_first=True, patience=2, holdout_every=3, **kwargs
+    )  # fmt: skip
+
+
+def states_equal(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(th.equal(a[key], b[key]) for key in a)
+
+
+@pytest.mark.parametrize("restore_best", [False, True])
+def test_restore_best_ends_the_round_with_the_best_checks_weights(restore_best: bool) -> None:
+    # Checks per round: before (5), after chunk 1 (3, the best), chunks 2 and 3 (4, 4: two bad checks -> stop).
+    training = scripted_callback([5.0, 3.0, 4.0, 4.0], restore_best=restore_best)
+    make_ddpg(make_vec_env()).learn(10 * MAX_STEPS, callback=training)  # rounds at episodes 4 and 8
+    trainer = training.trainer
+    assert isinstance(trainer, ScriptedTrainer) and training.n_rounds == 2
+    metrics = training.last_round_metrics
+    assert metrics["n_batches"] == 30 and len(trainer.chunk_states) == 6
+    after_best, after_last = trainer.chunk_states[3], trainer.chunk_states[5]  # the second round's chunks 1 and 3
+    assert not states_equal(after_best, after_last)
+    assert states_equal(dict(trainer.model.state_dict()), after_best if restore_best else after_last)
+    if restore_best:
+        assert metrics["val_nll"] == 3.0 and metrics["last_val_nll"] == 4.0
+        assert metrics["kept_batches"] == 10 and metrics["model_unchanged"] == 0.0
+        assert metrics["n_rescored"] > 0
+    else:
+        assert metrics["val_nll"] == 4.0 and "kept_batches" not in metrics
+
+
+def test_restore_best_leaves_a_converged_model_unchanged_and_skips_the_rescore() -> None:
+    # No check beats the model before the round: every round ends with the weights it started from.
+    training = scripted_callback([3.0, 4.0, 4.0], restore_best=True)
+    rescored: list[int] = []
+    model = make_ddpg(make_vec_env())
+
+    class RoundWatcher(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if training.n_rounds > len(rescored):
+                rescored.append(int(training.last_round_metrics["n_rescored"]))
+
+    start: dict[str, th.Tensor] = copy.deepcopy(training.trainer.model.state_dict())  # type: ignore[union-attr]
+    buffer_scores: list[np.ndarray] = []
+    model.learn(10 * MAX_STEPS, callback=[training, RoundWatcher()])
+    assert training.n_rounds == 2
+    buffer = training.buffer
+    buffer_scores.append(np.asarray(buffer.transition_scores).copy())
+    metrics = training.last_round_metrics
+    assert metrics["model_unchanged"] == 1.0 and metrics["kept_batches"] == 0 and metrics["n_batches"] == 20
+    assert states_equal(dict(training.trainer.model.state_dict()), start)  # type: ignore[union-attr]
+    # The first round always rescores the whole buffer (it attaches the scorer); the second has nothing to redo.
+    assert rescored[0] > 0 and rescored[1] == 0
+    assert training.rescored_transitions == rescored[0]
+    # The stored scores are still those of the (unchanged) model: rescoring now would not change them.
+    buffer.rescore(training.scorer)
+    assert np.array_equal(np.asarray(buffer.transition_scores), buffer_scores[0], equal_nan=True)
 
 
 def test_model_precision_and_fused_adam_are_config_keys_that_reach_the_trainer() -> None:
