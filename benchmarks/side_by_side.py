@@ -1,0 +1,131 @@
+"""Wall clock per training episode of runs that shared the machine, over the window in which all of them ran.
+
+Runs of the sample-efficiency study share the 2 vCPUs, and they start and stop at different times, so their own
+averages are taken under different loads. This script reads each run's TensorBoard events (``eval/train_episodes``:
+the episode count at each evaluation with its wall-clock time; all ``tb/run_*`` folders, so resumed runs count whole)
+and compares the runs over the **common window** — from the latest first evaluation to the earliest last one — where
+every run shared the machine with the same others: seconds per training episode (evaluation included, the same
+protocol in every arm), its ratio to the first run, and for CAI runs the model-training and rescoring seconds of the
+rounds inside the window (``cai/train_seconds``, ``cai/rescore_seconds``, ``cai/n_batches``, ``cai/model_unchanged``).
+
+    python benchmarks/side_by_side.py results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_her_s2 \\
+        results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_cai-prio-es_s2 \\
+        results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_cai-prio-fast_s0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+EPISODES_TAG = "eval/train_episodes"
+ROUND_TAGS = ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches", "cai/model_unchanged")
+
+
+def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """
+    ``(wall_time, value)`` rows of each tag over all ``tb/run_*`` event folders of a run, in wall-clock order.
+
+    :param run_dir: Run directory of ``sb3-cai train``.
+    :param tags: Scalar tags; a tag the run never logged gives an empty (0, 2) array.
+    """
+    folders = sorted((run_dir / "tb").glob("*"))
+    if not folders:
+        raise FileNotFoundError(f"{run_dir} has no TensorBoard folder tb/*")
+    rows: dict[str, list[tuple[float, float]]] = {tag: [] for tag in tags}
+    for folder in folders:
+        events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+        events.Reload()
+        available = set(events.Tags()["scalars"])
+        for tag in tags:
+            if tag in available:
+                rows[tag] += [(event.wall_time, event.value) for event in events.Scalars(tag)]
+    return {tag: np.array(sorted(values), dtype=np.float64).reshape(-1, 2) for tag, values in rows.items()}
+
+
+def episodes_at(progress: np.ndarray, wall_time: float) -> float:
+    """Training episodes done at ``wall_time``, linear between the evaluations of ``progress`` (rows wall, episodes)."""
+    return float(np.interp(wall_time, progress[:, 0], progress[:, 1]))
+
+
+def compare(run_dirs: list[Path]) -> dict[str, Any]:
+    """
+    Seconds per episode of every run over the common window, the ratio to the first run, and the CAI split.
+
+    :param run_dirs: Run directories; the first is the reference of the ratios.
+    :return: ``{"window": [start, end], "seconds": ..., "runs": {name: figures}}`` (wall times in seconds since the epoch).
+    """
+    scalars = {run_dir.name: read_scalars(run_dir, (EPISODES_TAG, *ROUND_TAGS)) for run_dir in run_dirs}
+    for name, tags in scalars.items():
+        if len(tags[EPISODES_TAG]) < 2:
+            raise ValueError(f"{name}: needs at least two evaluations ({EPISODES_TAG}) to measure a rate")
+    start = max(tags[EPISODES_TAG][0, 0] for tags in scalars.values())
+    end = min(tags[EPISODES_TAG][-1, 0] for tags in scalars.values())
+    if end <= start:
+        raise ValueError("the runs never ran at the same time (no common window between their evaluations)")
+    runs: dict[str, dict[str, float]] = {}
+    for name, tags in scalars.items():
+        progress = tags[EPISODES_TAG]
+        episodes = episodes_at(progress, end) - episodes_at(progress, start)
+        figures = {
+            "episodes_in_window": episodes,
+            "first_episode": episodes_at(progress, start),
+            "last_episode": episodes_at(progress, end),
+            "seconds_per_episode": (end - start) / episodes if episodes > 0 else float("inf"),
+        }
+        inside = {tag: rows[(rows[:, 0] >= start) & (rows[:, 0] <= end)] for tag, rows in tags.items() if tag in ROUND_TAGS}
+        if len(tags["cai/train_seconds"]):
+            figures["rounds"] = float(len(inside["cai/train_seconds"]))
+            figures["model_seconds_per_episode"] = inside["cai/train_seconds"][:, 1].sum() / episodes
+            figures["rescore_seconds_per_episode"] = inside["cai/rescore_seconds"][:, 1].sum() / episodes
+            figures["minibatches"] = float(inside["cai/n_batches"][:, 1].sum())
+            if len(tags["cai/model_unchanged"]):
+                figures["unchanged_rounds"] = float(inside["cai/model_unchanged"][:, 1].sum())
+        runs[name] = figures
+    reference = runs[run_dirs[0].name]["seconds_per_episode"]
+    for figures in runs.values():
+        figures["ratio"] = figures["seconds_per_episode"] / reference
+    return {"window": [start, end], "seconds": end - start, "runs": runs}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A Markdown table of :func:`compare`'s result."""
+    lines = [
+        f"common window: {result['seconds']:.0f} s",
+        "",
+        "| run | episodes in the window | s per episode | ratio | model s / episode | rescoring s / episode | rounds "
+        "(minibatches, unchanged with restore_best) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, f in result["runs"].items():
+        cai = "rounds" in f
+        model = f"{f['model_seconds_per_episode']:.3f}" if cai else "–"
+        rescore = f"{f['rescore_seconds_per_episode']:.3f}" if cai else "–"
+        unchanged = f", {f['unchanged_rounds']:.0f}" if "unchanged_rounds" in f else ""
+        rounds = f"{f['rounds']:.0f} ({f['minibatches']:,.0f}{unchanged})" if cai else "–"
+        lines.append(
+            f"| {name} | {f['first_episode']:,.0f}–{f['last_episode']:,.0f} | {f['seconds_per_episode']:.3f} | "
+            f"{f['ratio']:.2f}× | {model} | {rescore} | {rounds} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories; the first is the reference")
+    parser.add_argument("--json", type=Path, help="write the figures here")
+    args = parser.parse_args(argv)
+    result = compare(args.runs)
+    print(format_table(result))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main()
