@@ -6,7 +6,8 @@ the episode count at each evaluation with its wall-clock time; all ``tb/run_*`` 
 and compares the runs over the **common window** — from the latest first evaluation to the earliest last one — where
 every run shared the machine with the same others: seconds per training episode (evaluation included, the same
 protocol in every arm), its ratio to the first run, and for CAI runs the model-training and rescoring seconds of the
-rounds inside the window (``cai/train_seconds``, ``cai/rescore_seconds``, ``cai/n_batches``, ``cai/model_unchanged``).
+rounds inside the window (``cai/train_seconds``, ``cai/rescore_seconds``, ``cai/n_batches``, ``cai/model_unchanged``)
+and, with early stopping, the held-out NLL of the model each round ended with (``cai/val_nll``: median and worst).
 
     python benchmarks/side_by_side.py results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_her_s2 \\
         results/sample_efficiency_paper_ddpg/runs/FetchPush-v4_cai-prio-es_s2 \\
@@ -24,7 +25,7 @@ import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 EPISODES_TAG = "eval/train_episodes"
-ROUND_TAGS = ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches", "cai/model_unchanged")
+ROUND_TAGS = ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches", "cai/model_unchanged", "cai/val_nll")
 
 
 def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -86,6 +87,9 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
             figures["minibatches"] = float(inside["cai/n_batches"][:, 1].sum())
             if len(tags["cai/model_unchanged"]):
                 figures["unchanged_rounds"] = float(inside["cai/model_unchanged"][:, 1].sum())
+            if len(inside["cai/val_nll"]):
+                figures["median_val_nll"] = float(np.median(inside["cai/val_nll"][:, 1]))
+                figures["worst_val_nll"] = float(inside["cai/val_nll"][:, 1].max())
         runs[name] = figures
     reference = runs[run_dirs[0].name]["seconds_per_episode"]
     for figures in runs.values():
@@ -99,8 +103,8 @@ def format_table(result: dict[str, Any]) -> str:
         f"common window: {result['seconds']:.0f} s",
         "",
         "| run | episodes in the window | s per episode | ratio | model s / episode | rescoring s / episode | rounds "
-        "(minibatches, unchanged with restore_best) |",
-        "|---|---|---|---|---|---|---|",
+        "(minibatches, unchanged with restore_best) | held-out NLL of the kept model: median / worst |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, f in result["runs"].items():
         cai = "rounds" in f
@@ -108,9 +112,10 @@ def format_table(result: dict[str, Any]) -> str:
         rescore = f"{f['rescore_seconds_per_episode']:.3f}" if cai else "–"
         unchanged = f", {f['unchanged_rounds']:.0f}" if "unchanged_rounds" in f else ""
         rounds = f"{f['rounds']:.0f} ({f['minibatches']:,.0f}{unchanged})" if cai else "–"
+        val = f"{f['median_val_nll']:.2f} / {f['worst_val_nll']:.2f}" if "median_val_nll" in f else "–"
         lines.append(
             f"| {name} | {f['first_episode']:,.0f}–{f['last_episode']:,.0f} | {f['seconds_per_episode']:.3f} | "
-            f"{f['ratio']:.2f}× | {model} | {rescore} | {rounds} |"
+            f"{f['ratio']:.2f}× | {model} | {rescore} | {rounds} | {val} |"
         )
     return "\n".join(lines)
 

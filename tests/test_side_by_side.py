@@ -15,6 +15,7 @@ def write_run(path: Path, evaluations: list[tuple[float, float]], rounds: list[t
     for offset, episodes in evaluations:
         writer.add_scalar("eval/train_episodes", episodes, global_step=int(episodes * 50), walltime=T0 + offset)
     for offset, train, rescore in rounds:
+        writer.add_scalar("cai/val_nll", -train, walltime=T0 + offset)
         writer.add_scalar("cai/train_seconds", train, walltime=T0 + offset)
         writer.add_scalar("cai/rescore_seconds", rescore, walltime=T0 + offset)
         writer.add_scalar("cai/n_batches", 1000, walltime=T0 + offset)
@@ -41,6 +42,7 @@ def test_common_window_rates_and_split(tmp_path: Path) -> None:
     assert cai["rounds"] == 2 and cai["minibatches"] == 2000
     assert cai["model_seconds_per_episode"] == pytest.approx(80.0 / 700.0)
     assert cai["rescore_seconds_per_episode"] == pytest.approx(30.0 / 700.0)
+    assert cai["median_val_nll"] == pytest.approx(-40.0) and cai["worst_val_nll"] == pytest.approx(-30.0)
     assert "rounds" not in her
     assert "2.00×" in bench.format_table(result)
 
