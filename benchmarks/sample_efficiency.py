@@ -374,7 +374,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="FetchPush-v4")
-    parser.add_argument("--presets", nargs="+", default=["her", "cai-prio"], help="the first is the baseline")
+    parser.add_argument(
+        "--presets", nargs="*", default=["her", "cai-prio"], help="the first is the baseline; none: only the --arm variants"
+    )
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--episodes", type=int, default=3_000)
     parser.add_argument("--out", default="results/sample_efficiency")
@@ -402,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     arms = [(preset, preset, []) for preset in args.presets] + [parse_arm(values) for values in args.arm]
     names = [arm[0] for arm in arms]
+    if not names:
+        raise SystemExit("nothing to run: give --presets and/or --arm")
     if len(set(names)) != len(names):
         raise SystemExit(f"arm names must be unique, got {names}")
     jobs = [(arm, seed) for seed in args.seeds for arm in arms]

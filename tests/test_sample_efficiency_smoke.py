@@ -90,3 +90,18 @@ def test_summary_table_shows_the_range_of_episodes_while_seeds_differ() -> None:
     }
     table = script.summary_markdown(summary)
     assert "| her | 2 | 10000 |" in table and "| cai | 2 | 400–5600 |" in table
+
+
+def test_arms_alone_are_a_study_and_nothing_is_an_error(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    out = tmp_path / "se"
+    common = ["--env", "OneDSlide-v0", "--seeds", "0", "--out", str(out), "--summarize-only"]
+    assert bench.main(["--presets", "--arm", "prio-a0.5", "cai-prio", "cai.alpha=0.5", *common]) == 0
+    summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
+    assert list(summary["presets"]) == ["prio-a0.5"] and summary["presets"]["prio-a0.5"]["seeds"] == {}
+    try:
+        bench.main(["--presets", *common])
+    except SystemExit as error:
+        assert "nothing to run" in str(error)
+    else:
+        raise AssertionError("an empty study must be refused")
