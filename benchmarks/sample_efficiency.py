@@ -327,7 +327,8 @@ def plot_curves(curves: dict[str, dict[int, list[dict[str, float]]]], title: str
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left")
+    if ax.get_legend_handles_labels()[0]:  # no curve yet (no run has evaluated): no legend
+        ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
