@@ -185,21 +185,37 @@ def episodes_to_reach(rows: list[dict[str, float]], threshold: float) -> float |
     return None
 
 
+def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """
+    ``(wall_time, value)`` rows of each TensorBoard scalar over all ``tb/*`` event folders of a run (a resumed run
+    has several), in wall-clock order.
+
+    :param run_dir: The run directory.
+    :param tags: Scalar tags; a tag the run never logged (or a run without a ``tb`` folder) gives a (0, 2) array.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    rows: dict[str, list[tuple[float, float]]] = {tag: [] for tag in tags}
+    for events in sorted((run_dir / "tb").glob("*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        available = set(accumulator.Tags()["scalars"])
+        for tag in tags:
+            if tag in available:
+                rows[tag] += [(event.wall_time, event.value) for event in accumulator.Scalars(tag)]
+    return {tag: np.array(sorted(values), dtype=np.float64).reshape(-1, 2) for tag, values in rows.items()}
+
+
 def time_split(run_dir: Path) -> dict[str, float]:
     """Seconds spent in CAI model training and rescoring (sums of the ``cai/`` TensorBoard scalars) and in total.
 
     :param run_dir: The run directory.
     """
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    totals = {"model_train_s": 0.0, "rescore_s": 0.0}
-    for events in sorted((run_dir / "tb").glob("*")):
-        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
-        accumulator.Reload()
-        tags = accumulator.Tags()["scalars"]
-        for tag, key in (("cai/train_seconds", "model_train_s"), ("cai/rescore_seconds", "rescore_s")):
-            if tag in tags:
-                totals[key] += float(sum(event.value for event in accumulator.Scalars(tag)))
+    scalars = read_scalars(run_dir, ("cai/train_seconds", "cai/rescore_seconds"))
+    totals = {
+        "model_train_s": float(scalars["cai/train_seconds"][:, 1].sum()),
+        "rescore_s": float(scalars["cai/rescore_seconds"][:, 1].sum()),
+    }
     rows = read_results(run_dir)
     totals["total_s"] = rows[-1]["wall_time_s"] if rows else float("nan")
     totals["agent_and_env_s"] = totals["total_s"] - totals["model_train_s"] - totals["rescore_s"]
@@ -222,20 +238,11 @@ def cai_diagnostics(run_dir: Path) -> dict[str, float | None]:
 
     :param run_dir: The run directory.
     """
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    values: dict[str, list[float]] = {key: [] for _, key, _ in DIAGNOSTIC_TAGS}
-    for events in sorted((run_dir / "tb").glob("*")):
-        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
-        accumulator.Reload()
-        tags = accumulator.Tags()["scalars"]
-        for tag, key, _ in DIAGNOSTIC_TAGS:
-            if tag in tags:
-                values[key] += [event.value for event in accumulator.Scalars(tag)]
+    scalars = read_scalars(run_dir, tuple(tag for tag, _, _ in DIAGNOSTIC_TAGS))
     out: dict[str, float | None] = {}
-    for _, key, reduction in DIAGNOSTIC_TAGS:
-        series = values[key]
-        out[key] = None if not series else float(np.mean(series) if reduction == "mean" else series[-1])
+    for tag, key, reduction in DIAGNOSTIC_TAGS:
+        series = scalars[tag][:, 1]
+        out[key] = None if not series.size else float(np.mean(series) if reduction == "mean" else series[-1])
     return out
 
 

@@ -18,35 +18,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sample_efficiency import read_scalars  # a sibling script, not a package
 
 EPISODES_TAG = "eval/train_episodes"
 ROUND_TAGS = ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches", "cai/model_unchanged", "cai/val_nll")
-
-
-def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """
-    ``(wall_time, value)`` rows of each tag over all ``tb/run_*`` event folders of a run, in wall-clock order.
-
-    :param run_dir: Run directory of ``sb3-cai train``.
-    :param tags: Scalar tags; a tag the run never logged gives an empty (0, 2) array.
-    """
-    folders = sorted((run_dir / "tb").glob("*"))
-    if not folders:
-        raise FileNotFoundError(f"{run_dir} has no TensorBoard folder tb/*")
-    rows: dict[str, list[tuple[float, float]]] = {tag: [] for tag in tags}
-    for folder in folders:
-        events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
-        events.Reload()
-        available = set(events.Tags()["scalars"])
-        for tag in tags:
-            if tag in available:
-                rows[tag] += [(event.wall_time, event.value) for event in events.Scalars(tag)]
-    return {tag: np.array(sorted(values), dtype=np.float64).reshape(-1, 2) for tag, values in rows.items()}
 
 
 def episodes_at(progress: np.ndarray, wall_time: float) -> float:
@@ -61,6 +43,9 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
     :param run_dirs: Run directories; the first is the reference of the ratios.
     :return: ``{"window": [start, end], "seconds": ..., "runs": {name: figures}}`` (wall times in seconds since the epoch).
     """
+    for run_dir in run_dirs:
+        if not any((run_dir / "tb").glob("*")):
+            raise FileNotFoundError(f"{run_dir} has no TensorBoard folder tb/*")
     scalars = {run_dir.name: read_scalars(run_dir, (EPISODES_TAG, *ROUND_TAGS)) for run_dir in run_dirs}
     for name, tags in scalars.items():
         if len(tags[EPISODES_TAG]) < 2:
