@@ -405,11 +405,10 @@ def test_restore_best_leaves_a_converged_model_unchanged_and_skips_the_rescore()
                 rescored.append(int(training.last_round_metrics["n_rescored"]))
 
     start: dict[str, th.Tensor] = copy.deepcopy(training.trainer.model.state_dict())  # type: ignore[union-attr]
-    buffer_scores: list[np.ndarray] = []
     model.learn(10 * MAX_STEPS, callback=[training, RoundWatcher()])
     assert training.n_rounds == 2
     buffer = training.buffer
-    buffer_scores.append(np.asarray(buffer.transition_scores).copy())
+    stored_scores = np.asarray(buffer.transition_scores).copy()
     metrics = training.last_round_metrics
     assert metrics["model_unchanged"] == 1.0 and metrics["kept_batches"] == 0 and metrics["n_batches"] == 20
     assert states_equal(dict(training.trainer.model.state_dict()), start)  # type: ignore[union-attr]
@@ -418,7 +417,7 @@ def test_restore_best_leaves_a_converged_model_unchanged_and_skips_the_rescore()
     assert training.rescored_transitions == rescored[0]
     # The stored scores are still those of the (unchanged) model: rescoring now would not change them.
     buffer.rescore(training.scorer)
-    assert np.array_equal(np.asarray(buffer.transition_scores), buffer_scores[0], equal_nan=True)
+    assert np.array_equal(np.asarray(buffer.transition_scores), stored_scores, equal_nan=True)
 
 
 def test_model_precision_and_fused_adam_are_config_keys_that_reach_the_trainer() -> None:
