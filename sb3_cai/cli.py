@@ -96,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "presets":
             for name, changes in PRESETS.items():
-                print(f"{name:16s} {yaml.safe_dump(changes, default_flow_style=True).strip()}")
+                print(f"{name:16s} {yaml.safe_dump(changes, default_flow_style=True, width=float('inf')).strip()}")
             return 0
         from sb3_cai import training
 

@@ -8,6 +8,7 @@ preset                        prioritization  bonus  active  notes
 ============================  ==============  =====  ======  =====================================
 ``her``                       uniform         no     no      the baseline (random ε 0.3)
 ``cai-prio``                  rank            no     no      the paper's largest single gain
+``cai-prio-fast``             rank            no     no      ``cai-prio`` with cheap model rounds
 ``cai-bonus``                 uniform         yes    no
 ``cai-active``                uniform         no     yes     random ε off (0) in active runs
 ``cai-prio-bonus``            rank            yes    no
@@ -119,10 +120,27 @@ BASE_CONFIG: Config = {
     },
 }
 
+#: Cheaper model rounds than the paper's schedule (docs/performance.md): held-out NLL checked every 500 minibatches,
+#: the first check before the round, early stopping (patience 2) that keeps the best check's weights, so a round that
+#: improves nothing leaves the model unchanged and skips the rescore; newest-1,000-episode rescoring between full
+#: rescores; bfloat16 autocast and fused Adam for the model's minibatches. On FetchPush it learned as fast as the
+#: paper's schedule per episode at about 1.1x HER's wall clock (docs/results_sample_efficiency.md). Merge it into any
+#: CAI preset's ``cai`` section to make that preset cheap.
+FAST_MODEL_TRAINING: Config = {
+    "early_stopping": True,
+    "validation_every": 500,
+    "validate_first": True,
+    "restore_best": True,
+    "rescore_newest_only": 1_000,
+    "model_precision": "bfloat16",
+    "model_fused_adam": True,
+}
+
 #: What each preset changes relative to :data:`BASE_CONFIG`.
 PRESETS: dict[str, Config] = {
     "her": {},
     "cai-prio": {"cai": {"prioritization": "rank"}},
+    "cai-prio-fast": {"cai": {"prioritization": "rank", **FAST_MODEL_TRAINING}},
     "cai-bonus": {"cai": {"bonus": True}},
     "cai-active": {"cai": {"active": True}, "agent": {"random_eps": 0.0}},
     "cai-prio-bonus": {"cai": {"prioritization": "rank", "bonus": True}},

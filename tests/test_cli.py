@@ -143,6 +143,7 @@ def test_config_without_arguments_is_the_short_default_run(capsys: pytest.Captur
 PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
     "her": ("uniform", False, False, 0.3, True),
     "cai-prio": ("rank", False, False, 0.3, True),
+    "cai-prio-fast": ("rank", False, False, 0.3, True),
     "cai-bonus": ("uniform", True, False, 0.3, True),
     "cai-active": ("uniform", False, True, 0.0, True),
     "cai-prio-bonus": ("rank", True, False, 0.3, True),
@@ -150,6 +151,45 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
     "cai-all": ("rank", True, True, 0.0, True),
     "cai-intrinsic": ("uniform", True, False, 0.3, False),
 }
+
+
+def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_runs() -> None:
+    """``cai-prio-fast`` is exactly the ``--arm cai-prio-fast cai-prio ...`` of the FetchPush runs in the results page
+    (their saved config), and the model-training callback it builds gets those settings."""
+    fast = make_config("cai-prio-fast", "FetchPush-v4")
+    arm = make_config(
+        "cai-prio",
+        "FetchPush-v4",
+        {
+            "cai": {
+                "early_stopping": True,
+                "validation_every": 500,
+                "validate_first": True,
+                "restore_best": True,
+                "rescore_newest_only": 1000,
+                "model_precision": "bfloat16",
+                "model_fused_adam": True,
+            }
+        },
+    )
+    assert fast["preset"] == "cai-prio-fast"
+    assert {**fast, "preset": "cai-prio"} == arm
+    run_dir = REPO / "results" / "sample_efficiency_paper_ddpg" / "runs" / "FetchPush-v4_cai-prio-fast_s0"
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["cai"] == fast["cai"]
+    kwargs = training_callback_kwargs(fast)
+    assert (kwargs["early_stopping"], kwargs["validation_every"], kwargs["validate_first"], kwargs["restore_best"]) == (
+        True,
+        500,
+        True,
+        True,
+    )
+    assert kwargs["rescore_newest_only"] == 1000
+    assert kwargs["trainer_kwargs"] == {"precision": "bfloat16", "fused": True}
+    # The paper's own preset keeps the paper's procedure.
+    paper = training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))
+    assert (paper["early_stopping"], paper["restore_best"], paper["rescore_newest_only"]) == (False, False, None)
+    assert paper["trainer_kwargs"] == {"precision": "float32", "fused": False}
 
 
 def test_preset_table_matches_the_docs() -> None:
