@@ -18,6 +18,9 @@ A variant of a preset is an arm of its own, with a name, a preset and overrides,
 ``--arm cai-prio-a0.5 cai-prio cai.alpha=0.5`` (run directories ``<ENV>_cai-prio-a0.5_s<SEED>``); arms are compared
 with the first preset like presets are.
 
+With ``--set eval.stop_at_success=0.8`` a run ends once it reaches 80 % test success (the CAI arms of a study
+whose budget is sized for HER); the runner counts such a run as finished.
+
 ``--smoke`` runs a tiny version in about a minute (used by the test suite).
 """
 
@@ -39,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from sb3_cai.evaluation import read_results
+from sb3_cai.training import STOPPED_KEY
 
 SMOKE_OVERRIDES = [
     "agent.warmup_episodes=4",
@@ -111,6 +115,9 @@ def launch(
             command += ["--resume", str(run_dir), "--episodes", str(episodes)]
             state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
             if state["episodes_done"] >= episodes:
+                return 0
+            if STOPPED_KEY in state:  # finished: it reached its eval.stop_at_success
+                print(f"skipping {name}: stopped at success at episode {state['episodes_done']}", flush=True)
                 return 0
         else:
             if (run_dir / "config.yaml").exists():  # started but never checkpointed: start again

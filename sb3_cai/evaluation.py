@@ -121,6 +121,10 @@ class EpisodeEvalCallback(BaseCallback):
     :param results_path: CSV file with columns ``episode, timesteps, success_rate, mean_return, wall_time_s``;
         rows are appended, so a resumed run continues the same file. A JSON twin (same name, ``.json``) is rewritten.
     :param episodes_done: Episodes already trained (when resuming), so the schedule continues where it stopped.
+    :param stop_at_success: Stop training (``learn()`` returns) after an evaluation that makes ``stop_consecutive``
+        evaluations in a row — those of the results file included — reach this success rate; ``None``: never stop.
+        :attr:`stopped` says whether it happened.
+    :param stop_consecutive: How many evaluations in a row must reach ``stop_at_success``.
     :param verbose: Print each evaluation.
     """
 
@@ -131,11 +135,22 @@ class EpisodeEvalCallback(BaseCallback):
         n_eval_episodes: int = 100,
         results_path: str | Path | None = None,
         episodes_done: int = 0,
+        stop_at_success: float | None = None,
+        stop_consecutive: int = 1,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         if eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+        if stop_at_success is not None and not 0 < stop_at_success <= 1:
+            raise ValueError(f"stop_at_success must be None or a success rate in (0, 1], got {stop_at_success}")
+        if stop_consecutive < 1:
+            raise ValueError(f"stop_consecutive must be >= 1, got {stop_consecutive}")
+        if stop_at_success is not None and n_eval_episodes < 1:
+            raise ValueError("stop_at_success needs evaluations (n_eval_episodes >= 1)")
+        self.stop_at_success = stop_at_success
+        self.stop_consecutive = stop_consecutive
+        self.stopped = False
         self.eval_env = eval_env
         self.eval_every = eval_every
         self.n_eval_episodes = n_eval_episodes
@@ -151,7 +166,21 @@ class EpisodeEvalCallback(BaseCallback):
         if self.episodes_done >= self._next_eval and self.n_eval_episodes > 0:
             self._next_eval = (self.episodes_done // self.eval_every + 1) * self.eval_every
             self.evaluate()
+            if self.success_reached():
+                self.stopped = True
+                if self.verbose:
+                    print(
+                        f"stopping at episode {self.episodes_done}: {self.stop_consecutive} evaluation(s) in a row "
+                        f"reached success rate {self.stop_at_success}"
+                    )
+                return False
         return True
+
+    def success_reached(self) -> bool:
+        """Whether the newest ``stop_consecutive`` evaluations all reached ``stop_at_success`` (never without one)."""
+        if self.stop_at_success is None or len(self.results) < self.stop_consecutive:
+            return False
+        return all(row["success_rate"] >= self.stop_at_success for row in self.results[-self.stop_consecutive :])
 
     def evaluate(self) -> dict[str, Any]:
         """Run one evaluation now, log it under ``eval/`` and append it to the results files.

@@ -113,6 +113,9 @@ BASE_CONFIG: Config = {
     "eval": {
         "every_episodes": 200,
         "n_episodes": 100,
+        # Stop training once this many evaluations in a row reached this success rate (null: train the whole budget).
+        "stop_at_success": None,
+        "stop_consecutive": 1,
     },
     "checkpoint": {
         "every_episodes": 1_000,
@@ -392,6 +395,7 @@ def validate_config(config: Config) -> None:
         ("cai.min_delta", config["cai"]["min_delta"] >= 0),
         ("eval.every_episodes", config["eval"]["every_episodes"] >= 1),
         ("eval.n_episodes", config["eval"]["n_episodes"] >= 0),
+        ("eval.stop_consecutive", config["eval"]["stop_consecutive"] >= 1),
         ("checkpoint.every_episodes", config["checkpoint"]["every_episodes"] >= 1),
     ]
     for key, ok in checks:
@@ -418,6 +422,7 @@ def validate_config(config: Config) -> None:
         CAITrainingSchedule.from_phases(schedule, first_round=config["cai"]["first_round"], end=config["cai"]["schedule_end"])
     except (TypeError, ValueError) as error:
         raise ConfigError(f"Configuration value cai.schedule={schedule!r}: {error}") from error
+    _validate_stop_at_success(config)
     newest = config["cai"]["rescore_newest_only"]
     if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
         raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
@@ -434,3 +439,14 @@ def validate_config(config: Config) -> None:
         )
     if config["cai"]["bonus"] is False and config["cai"]["extrinsic_scale"] != 1.0:
         raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")
+
+
+def _validate_stop_at_success(config: Config) -> None:
+    """``eval.stop_at_success``: null or a success rate in (0, 1], and only with evaluations."""
+    stop = config["eval"]["stop_at_success"]
+    if stop is None:
+        return
+    if isinstance(stop, bool) or not isinstance(stop, (int, float)) or not 0 < stop <= 1:
+        raise ConfigError(f"Configuration value eval.stop_at_success={stop!r} must be null or a success rate in (0, 1]")
+    if config["eval"]["n_episodes"] == 0:
+        raise ConfigError("eval.stop_at_success needs evaluations (eval.n_episodes > 0)")

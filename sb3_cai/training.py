@@ -49,6 +49,8 @@ CONFIG_FILE = "config.yaml"
 RESULTS_FILE = "results.csv"
 CHECKPOINT_DIR = "checkpoint"
 STATE_FILE = "state.json"
+#: The key of ``state.json`` that marks a run stopped by ``eval.stop_at_success`` (``{"success_rate", "episode"}``).
+STOPPED_KEY = "stopped_at_success"
 
 
 def algorithm_class(name: str) -> type[OffPolicyAlgorithm]:
@@ -381,6 +383,13 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
         episodes_done = int(state["episodes_done"])
     except (ValueError, KeyError, TypeError) as error:
         raise RunError(f"Corrupt checkpoint state {str(checkpoint / STATE_FILE)!r}: {error}") from error
+    stop = config["eval"]["stop_at_success"]
+    if STOPPED_KEY in state and stop is not None and stop <= state[STOPPED_KEY]["success_rate"]:
+        raise RunError(
+            f"Run {str(run_dir)!r} stopped at episode {state[STOPPED_KEY]['episode']} because it reached "
+            f"eval.stop_at_success={state[STOPPED_KEY]['success_rate']}; to train on, raise eval.stop_at_success "
+            f"above that or set it to null in {str(run_dir / CONFIG_FILE)!r}"
+        )
     # Evaluations made after the checkpoint belong to a trajectory that is about to be replayed anew.
     moved = drop_results_after(run_dir / RESULTS_FILE, episodes_done) if config["episodes"] > episodes_done else 0
     if moved and verbose:
@@ -443,6 +452,8 @@ def _learn(
         n_eval_episodes=config["eval"]["n_episodes"],
         results_path=run_dir / RESULTS_FILE,
         episodes_done=episodes_done,
+        stop_at_success=config["eval"]["stop_at_success"],
+        stop_consecutive=config["eval"]["stop_consecutive"],
         verbose=verbose,
     )
     checkpoint = RunCheckpointCallback(
@@ -463,6 +474,11 @@ def _learn(
         )
         # SB3 writes recorded values at its next dump; the last CAI round and checkpoint would otherwise be lost.
         agent.logger.dump(agent.num_timesteps)
+        if evaluation.stopped:  # the checkpoint of the stop is written; mark it so that a resume does not go on blindly
+            state_path = run_dir / CHECKPOINT_DIR / STATE_FILE
+            state = json.loads(state_path.read_text())
+            state[STOPPED_KEY] = {"success_rate": config["eval"]["stop_at_success"], "episode": evaluation.episodes_done}
+            _atomic(state_path, lambda tmp: Path(tmp).write_text(json.dumps(state)))
     finally:
         eval_env.close()
         agent.get_env().close()  # type: ignore[union-attr]

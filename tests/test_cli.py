@@ -29,12 +29,14 @@ from torch import nn
 from torch.nn.utils import parametrize
 
 from sb3_cai import cli, training
+from sb3_cai import evaluation as evaluation_module
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
-from sb3_cai.config import parse_overrides
+from sb3_cai.config import ConfigError, parse_overrides
 from sb3_cai.evaluation import RESULT_FIELDS, read_results
 from sb3_cai.influence import CAIModel
 from sb3_cai.presets import PRESETS, make_config, training_callback_kwargs
+from sb3_cai.training import STOPPED_KEY
 from sb3_cai.wrappers import CAIBonusWrapper
 
 REPO = Path(__file__).resolve().parents[1]
@@ -615,3 +617,53 @@ def test_module_prefixed_env_ids_resolve(env_id: str, steps: int) -> None:
 
     assert training.ensure_env_registered(env_id) == env_id.split(":", 1)[-1]
     assert training.episode_length(env_id) == steps
+
+
+# --------------------------------------------------------------------------------------------- stopping at success
+
+
+def test_stop_at_success_ends_the_run_after_enough_evaluations_in_a_row(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Scripted success rates 0.9, 0.2, 0.85, 0.95, ...: with ``stop_at_success=0.8`` and 2 in a row the run stops
+    at the 4th evaluation (episode 40 of a 100-episode budget), checkpointed and marked; a resume refuses to go on
+    until the threshold is raised, then trains on and stops again at the next 2 evaluations that reach it."""
+    script = iter([0.9, 0.2, 0.85, 0.95, 0.5, 0.99, 0.97, 0.1])
+
+    def scripted(model: Any, env: Any, n_episodes: int) -> tuple[float, float]:
+        return next(script), -1.0
+
+    monkeypatch.setattr(evaluation_module, "evaluate_final_success", scripted)
+    argv = ["train", "--preset", "her", "--env", ENV, "--episodes", "100", "--log-dir", str(tmp_path)]
+    extra = ["--set", "eval.stop_at_success=0.8", "--set", "eval.stop_consecutive=2"]
+    code, out, err = run_cli([*argv, *tiny_args(*extra)], capsys)
+    assert code == 0, err
+    run_dir = tmp_path / f"{ENV}_her_s0"
+    assert [row["episode"] for row in read_results(run_dir)] == [10, 20, 30, 40]
+    assert "stopping at episode 40" in out
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == 40 and state["num_timesteps"] == 40 * 30
+    assert state[STOPPED_KEY] == {"success_rate": 0.8, "episode": 40}
+    # Same threshold: resuming would stop at once; the error says what to change.
+    code, _, err = run_cli(["train", "--resume", str(run_dir), "--no-progress-bar"], capsys)
+    assert code == 2 and "stop_at_success" in err and "episode 40" in err
+    config_path = run_dir / "config.yaml"
+    config = yaml.safe_load(config_path.read_text())
+    config["eval"]["stop_at_success"] = 0.96
+    config_path.write_text(yaml.safe_dump(config))
+    code, _, err = run_cli(["train", "--resume", str(run_dir), "--no-progress-bar"], capsys)
+    assert code == 0, err
+    # 0.5 at 50, 0.99 at 60, 0.97 at 70: the 2nd in a row at >= 0.96 ends it at 70.
+    assert [row["episode"] for row in read_results(run_dir)] == [10, 20, 30, 40, 50, 60, 70]
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == 70 and state[STOPPED_KEY] == {"success_rate": 0.96, "episode": 70}
+
+
+@pytest.mark.parametrize("value", [0, 1.5, -0.1, True, "high"])
+def test_stop_at_success_out_of_range_is_an_error(value: Any) -> None:
+    with pytest.raises(ConfigError, match=r"eval\.stop_at_success"):
+        make_config("her", ENV, {"eval": {"stop_at_success": value}})
+    with pytest.raises(ConfigError, match=r"eval\.stop_consecutive"):
+        make_config("her", ENV, {"eval": {"stop_at_success": 0.5, "stop_consecutive": 0}})
+    with pytest.raises(ConfigError, match="needs evaluations"):
+        make_config("her", ENV, {"eval": {"stop_at_success": 0.5, "n_episodes": 0}})

@@ -7,8 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 from helpers import BENCHMARKS, load_benchmark
+
+from sb3_cai.training import STOPPED_KEY
 
 SCRIPT = BENCHMARKS / "sample_efficiency.py"
 
@@ -64,6 +67,32 @@ def test_a_run_in_progress_is_not_restarted_by_a_second_runner(tmp_path: Path) -
     assert bench.claim_run(lock) is None
     assert lock.read_text() == str(os.getpid())
     lock.unlink()
+
+
+def test_a_run_stopped_at_success_is_finished_for_the_runner(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A checkpoint marked by ``eval.stop_at_success`` is not resumed (the resume would refuse), however large the
+    budget; an unmarked checkpoint below the budget is."""
+    bench = load_benchmark("sample_efficiency")
+    runs = tmp_path / "runs"
+    name = bench.run_name("OneDSlide-v0", "cai-prio", 0)
+    (runs / name / "checkpoint").mkdir(parents=True)
+    state = {"episodes_done": 400, "num_timesteps": 12_000, STOPPED_KEY: {"success_rate": 0.8, "episode": 400}}
+    (runs / name / "checkpoint" / "state.json").write_text(json.dumps(state))
+    launched: list[list[str]] = []
+
+    def fake_run(command: list[str], **kwargs: object) -> subprocess.CompletedProcess[str]:
+        launched.append(command)
+        return subprocess.CompletedProcess(command, 0)
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    assert bench.launch("OneDSlide-v0", ("cai-prio", "cai-prio", []), 0, 3000, runs, [], 1) == 0
+    assert launched == [] and "stopped at success at episode 400" in capsys.readouterr().out
+    del state[STOPPED_KEY]
+    (runs / name / "checkpoint" / "state.json").write_text(json.dumps(state))
+    assert bench.launch("OneDSlide-v0", ("cai-prio", "cai-prio", []), 0, 3000, runs, [], 1) == 0
+    assert len(launched) == 1 and "--resume" in launched[0] and launched[0][-1] == "3000"
 
 
 def test_summary_table_shows_the_range_of_episodes_while_seeds_differ() -> None:
