@@ -253,6 +253,8 @@ class RunCheckpointCallback(BaseCallback):
     :param save_buffer: Also save the replay buffer (large, but needed to resume without losing data).
     :param cai_callback: The CAI model-training callback whose state to save (``None`` when the run has none).
     :param episodes_done: Episodes already trained (when resuming).
+    :param evaluation: The run's evaluation callback: once it has stopped training at its ``stop_at_success``,
+        ``state.json`` records that under :data:`STOPPED_KEY` (``{"success_rate", "episode"}``).
     """
 
     def __init__(
@@ -262,6 +264,7 @@ class RunCheckpointCallback(BaseCallback):
         save_buffer: bool = True,
         cai_callback: BaseCallback | None = None,
         episodes_done: int = 0,
+        evaluation: EpisodeEvalCallback | None = None,
     ) -> None:
         super().__init__(verbose=0)
         self.checkpoint_dir = Path(checkpoint_dir)
@@ -269,6 +272,7 @@ class RunCheckpointCallback(BaseCallback):
         self.save_buffer = save_buffer
         self.cai_callback = cai_callback
         self.episodes_done = episodes_done
+        self.evaluation = evaluation
         self._next = (episodes_done // every_episodes + 1) * every_episodes
 
     def _on_step(self) -> bool:
@@ -295,7 +299,13 @@ class RunCheckpointCallback(BaseCallback):
             model = self.model
             assert isinstance(model, OffPolicyAlgorithm)
             _atomic(self.checkpoint_dir / "replay_buffer.pkl", lambda tmp: model.save_replay_buffer(tmp))
-        state = {"episodes_done": self.episodes_done, "num_timesteps": self.model.num_timesteps, "saved_at": time.time()}
+        state: dict[str, Any] = {
+            "episodes_done": self.episodes_done,
+            "num_timesteps": self.model.num_timesteps,
+            "saved_at": time.time(),
+        }
+        if self.evaluation is not None and self.evaluation.stopped:  # so that a resume does not go on blindly
+            state[STOPPED_KEY] = {"success_rate": self.evaluation.stop_at_success, "episode": self.episodes_done}
         _atomic(self.checkpoint_dir / STATE_FILE, lambda tmp: Path(tmp).write_text(json.dumps(state)))
         self.logger.record("time/checkpoint_s", time.time() - start)
 
@@ -462,6 +472,7 @@ def _learn(
         save_buffer=config["checkpoint"]["save_buffer"],
         cai_callback=training_callback,
         episodes_done=episodes_done,
+        evaluation=evaluation,
     )
     callbacks = [cb for cb in (training_callback, exploration_callback) if cb is not None] + [evaluation, checkpoint]
     try:
@@ -474,11 +485,6 @@ def _learn(
         )
         # SB3 writes recorded values at its next dump; the last CAI round and checkpoint would otherwise be lost.
         agent.logger.dump(agent.num_timesteps)
-        if evaluation.stopped:  # the checkpoint of the stop is written; mark it so that a resume does not go on blindly
-            state_path = run_dir / CHECKPOINT_DIR / STATE_FILE
-            state = json.loads(state_path.read_text())
-            state[STOPPED_KEY] = {"success_rate": config["eval"]["stop_at_success"], "episode": evaluation.episodes_done}
-            _atomic(state_path, lambda tmp: Path(tmp).write_text(json.dumps(state)))
     finally:
         eval_env.close()
         agent.get_env().close()  # type: ignore[union-attr]

@@ -128,9 +128,5 @@ def test_arms_alone_are_a_study_and_nothing_is_an_error(tmp_path: Path) -> None:
     assert bench.main(["--presets", "--arm", "prio-a0.5", "cai-prio", "cai.alpha=0.5", *common]) == 0
     summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
     assert list(summary["presets"]) == ["prio-a0.5"] and summary["presets"]["prio-a0.5"]["seeds"] == {}
-    try:
+    with pytest.raises(SystemExit, match="nothing to run"):
         bench.main(["--presets", *common])
-    except SystemExit as error:
-        assert "nothing to run" in str(error)
-    else:
-        raise AssertionError("an empty study must be refused")
