@@ -174,6 +174,99 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
 
 
 @dataclass(frozen=True)
+class GoalRiseDiagnostics:
+    """
+    How much replay goes to the episodes in which one coordinate of the achieved goal rose: in Fetch (achieved goal =
+    the object's position, last axis = height) the episodes in which the robot lifted the object, the skill that
+    FetchPickAndPlace's goals in the air need and FetchPush never asks for.
+
+    :param n_episodes: Valid finished episodes.
+    :param rise_threshold: An episode counts as risen when the coordinate went at least this far above its value at the
+        episode's first step (at any later step).
+    :param axis: The achieved-goal coordinate.
+    :param risen_episode_share: Share of the episodes that rose (= their share of the transitions when all episodes have
+        the same length, i.e. their mass under uniform HER replay).
+    :param uniform_risen_mass: Their sampling mass under uniform replay (every stored transition equally likely).
+    :param replay_risen_mass: Their sampling mass under the buffer's episode priorities.
+    :param top_decile_mass: Sampling mass of the 10 % most likely episodes (0.1 for uniform replay of equal lengths).
+    :param top_decile_risen_share: Share of risen episodes among those 10 % (NaN with fewer than 10 episodes).
+    """
+
+    n_episodes: int
+    rise_threshold: float
+    axis: int
+    risen_episode_share: float
+    uniform_risen_mass: float
+    replay_risen_mass: float
+    top_decile_mass: float
+    top_decile_risen_share: float
+
+    def as_dict(self) -> dict[str, float]:
+        """:return: The fields as a plain dictionary (JSON-friendly)."""
+        return {key: float(value) for key, value in asdict(self).items()}
+
+
+def episode_goal_rise(buffer: HerReplayBuffer, axis: int = -1) -> np.ndarray:
+    """
+    Per valid finished episode (in the order of the buffer's episode table), how far one achieved-goal coordinate rose
+    above its value at the episode's first step: ``max_t next_achieved_goal[t, axis] − achieved_goal[0, axis]``.
+
+    :param buffer: A ``HerReplayBuffer`` (or :class:`~sb3_cai.CAIHerReplayBuffer`).
+    :param axis: The achieved-goal coordinate (negative values count from the end).
+    :return: Float array, one value per episode (≥ 0 once the coordinate does not fall; can be negative).
+    """
+    if not isinstance(buffer, HerReplayBuffer):
+        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    goal_dim = buffer.observations["achieved_goal"].shape[-1]
+    if not -goal_dim <= axis < goal_dim:
+        raise ValueError(f"axis {axis} is out of range for a {goal_dim}-dim achieved goal")
+    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    if start_rows.shape[0] == 0:
+        return np.zeros(0, dtype=np.float64)
+    rows, cols = episode_cells(start_rows, env_indices, lengths, buffer.buffer_size)
+    achieved = buffer.observations["achieved_goal"].reshape(buffer.buffer_size, buffer.n_envs, goal_dim)
+    next_achieved = buffer.next_observations["achieved_goal"].reshape(buffer.buffer_size, buffer.n_envs, goal_dim)
+    highest = np.maximum.reduceat(next_achieved[rows, cols, axis].astype(np.float64), np.cumsum(lengths) - lengths)
+    return highest - achieved[start_rows, env_indices, axis].astype(np.float64)
+
+
+def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02, axis: int = -1) -> GoalRiseDiagnostics:
+    """
+    Sampling mass on the episodes in which an achieved-goal coordinate rose (Fetch: the object was lifted), under
+    uniform replay and under the buffer's priorities.
+
+    :param buffer: A :class:`~sb3_cai.CAIHerReplayBuffer` (its priorities are read, nothing is changed) or a plain
+        ``HerReplayBuffer`` (uniform replay).
+    :param rise_threshold: See :class:`GoalRiseDiagnostics`; finite and > 0 (Fetch default: 2 cm).
+    :param axis: See :func:`episode_goal_rise`.
+    :return: The figures, see :class:`GoalRiseDiagnostics`.
+    """
+    if not np.isfinite(rise_threshold) or rise_threshold <= 0:
+        raise ValueError(f"rise_threshold must be a finite distance > 0, got {rise_threshold!r}")
+    rise = episode_goal_rise(buffer, axis)
+    if rise.shape[0] == 0:
+        raise ValueError("The buffer holds no finished episode to diagnose")
+    _, _, lengths, _ = _finished_episodes(buffer)
+    uniform = lengths / lengths.sum()
+    priorities = uniform
+    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
+        priorities = np.asarray(buffer.episode_priorities(), dtype=np.float64)
+    risen = rise >= rise_threshold
+    n_top = rise.shape[0] // 10
+    top = np.argsort(-priorities, kind="stable")[:n_top]
+    return GoalRiseDiagnostics(
+        n_episodes=int(rise.shape[0]),
+        rise_threshold=float(rise_threshold),
+        axis=int(axis),
+        risen_episode_share=float(risen.mean()),
+        uniform_risen_mass=float(uniform[risen].sum()),
+        replay_risen_mass=float(priorities[risen].sum()),
+        top_decile_mass=float(priorities[top].sum()) if n_top else float("nan"),
+        top_decile_risen_share=float(risen[top].mean()) if n_top else float("nan"),
+    )
+
+
+@dataclass(frozen=True)
 class ActionSaturation:
     """
     How often the stored actions sit at the bounds of the action space: the symptom of a saturated DDPG actor (its

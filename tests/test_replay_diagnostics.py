@@ -17,7 +17,14 @@ from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_cai import CAIHerReplayBuffer
-from sb3_cai.replay_diagnostics import action_saturation, episode_sums, moved_steps, replay_diagnostics
+from sb3_cai.replay_diagnostics import (
+    action_saturation,
+    episode_goal_rise,
+    episode_sums,
+    goal_rise_diagnostics,
+    moved_steps,
+    replay_diagnostics,
+)
 
 LENGTH = 5  # steps per synthetic episode
 STEP = 0.01  # how far the object moves in a moved step
@@ -153,6 +160,53 @@ def test_scores_that_equal_the_movement_separate_it_perfectly() -> None:
     assert figures.score_moved_spearman == pytest.approx(1.0)
 
 
+def test_goal_rise_against_the_construction_with_wrap_around() -> None:
+    # Episode k's goal rises by STEP in each of its first moved_counts[k] steps; 52 cells keep the newest 10 episodes.
+    moved_counts = [k % 6 for k in range(23)]
+    buffer = filled_buffer(moved_counts, buffer_size=52, prioritization="rank", score_fn=lambda obs: obs[:, 0])
+    table = buffer.episode_scores()
+    episode_ids = buffer.observations["observation"][table.start_rows, table.env_indices, 0].astype(int)
+    expected = STEP * np.array([moved_counts[k] for k in episode_ids], dtype=np.float64)
+    np.testing.assert_allclose(episode_goal_rise(buffer), expected, atol=1e-6)
+    np.testing.assert_allclose(episode_goal_rise(buffer, axis=0), expected, atol=1e-6)
+
+
+def test_goal_rise_replay_mass_against_closed_form() -> None:
+    moved_counts = [0, 4, 5, 1, 0, 3, 0, 0, 2, 0, 5, 0, 1, 0, 0, 4, 0, 0, 0, 2]
+    buffer = filled_buffer(moved_counts, buffer_size=200, prioritization="rank", score_fn=lambda obs: obs[:, 0] % 7)
+    scores = np.array([LENGTH * (k % 7) for k in range(len(moved_counts))], dtype=np.float64)
+    ranks = stats.rankdata(-scores, method="average")
+    p = (1.0 / ranks) / np.sum(1.0 / ranks)
+    risen = np.array(moved_counts) >= 3  # rise 3 * STEP or more
+    figures = goal_rise_diagnostics(buffer, rise_threshold=2.5 * STEP)
+    assert figures.n_episodes == 20
+    assert figures.risen_episode_share == pytest.approx(risen.mean())
+    assert figures.uniform_risen_mass == pytest.approx(risen.mean())
+    assert figures.replay_risen_mass == pytest.approx(p[risen].sum())
+    top = np.argsort(-p, kind="stable")[:2]  # scores 30 (episodes 6, 13): the two most likely episodes
+    assert sorted(top) == [6, 13]
+    assert figures.top_decile_mass == pytest.approx(p[top].sum())
+    assert figures.top_decile_risen_share == pytest.approx(risen[top].mean())
+
+    uniform = goal_rise_diagnostics(filled_buffer(moved_counts, buffer_size=200, cls=HerReplayBuffer), 2.5 * STEP)
+    assert uniform.replay_risen_mass == pytest.approx(risen.mean())
+    assert uniform.top_decile_mass == pytest.approx(0.1)
+
+
+def test_goal_rise_bad_input() -> None:
+    buffer = filled_buffer([1, 2])
+    with pytest.raises(ValueError, match="axis 1 is out of range for a 1-dim"):
+        episode_goal_rise(buffer, axis=1)
+    with pytest.raises(ValueError, match="rise_threshold"):
+        goal_rise_diagnostics(buffer, rise_threshold=0.0)
+    with pytest.raises(TypeError, match="HerReplayBuffer"):
+        episode_goal_rise(object())  # type: ignore[arg-type]
+    empty = filled_buffer([])
+    assert episode_goal_rise(empty).shape == (0,)
+    with pytest.raises(ValueError, match="no finished episode"):
+        goal_rise_diagnostics(empty)
+
+
 ACTIONS = [1.0, -1.0, 0.9995, -0.5, 0.25]  # step t of every episode, scaled by the episode's factor below
 
 
@@ -216,7 +270,8 @@ def test_script_writes_table_json_and_plot(tmp_path: Path, monkeypatch: pytest.M
     (tmp_path / "no_checkpoint").mkdir()
     out_json, out_png = tmp_path / "out.json", tmp_path / "out.png"
     argv = ["replay_diagnostics.py", *[str(p) for p in sorted(tmp_path.iterdir())], "--json", str(out_json)]
-    monkeypatch.setattr(sys, "argv", [*argv, "--plot", str(out_png), "--moved-threshold", str(STEP / 2)])
+    thresholds = ["--moved-threshold", str(STEP / 2), "--rise-threshold", str(2.5 * STEP)]
+    monkeypatch.setattr(sys, "argv", [*argv, "--plot", str(out_png), *thresholds])
     script.main()
     written = json.loads(out_json.read_text())
     assert sorted(written) == ["Env_cai_s0", "Env_her_s0"]
@@ -228,6 +283,10 @@ def test_script_writes_table_json_and_plot(tmp_path: Path, monkeypatch: pytest.M
         for prefix, newest in (("actions_", None), ("newest_actions_", script.NEWEST_EPISODES)):
             for key, value in action_saturation(buffer, newest_episodes=newest).as_dict().items():
                 assert written[name][prefix + key] == pytest.approx(value), prefix + key
+        for key, value in goal_rise_diagnostics(buffer, 2.5 * STEP).as_dict().items():
+            assert written[name]["rise_" + key] == pytest.approx(value, nan_ok=True), "rise_" + key
+    # One of the four episodes rose by 3 steps (the threshold is 2.5 steps).
+    assert written["Env_her_s0"]["rise_replay_risen_mass"] == pytest.approx(0.25)
     # Env_her_s0's even episodes 0 and 2 have 3 of 5 actions at a bound, the odd ones none.
     assert written["Env_her_s0"]["actions_bound_share"] == pytest.approx(6 / 20)
     assert out_png.stat().st_size > 1000
