@@ -1,0 +1,274 @@
+"""How good is a training run's own CAI model, against exact influence labels, and what does its episode ranking favour?
+
+The sample-efficiency runs train the forward model online, on the agent's own replay buffer, and rank episodes by
+the sum of their CAI scores. This script takes the model of one or more checkpointed runs
+(``RUN/checkpoint/cai_model.pt``, written by ``sb3-cai train``), collects fresh episodes with exact counterfactual
+labels (Fetch: ``cai_envs.InfluenceLabelWrapper``; 1D-Slide labels its own steps) from behaviour policies — the
+checkpointed agents of ``--policy-runs`` with Gaussian action noise, and uniform random actions — and reports:
+
+* per step: ROC-AUC and average precision of the CAI score for ``has_influence`` (scikit-learn), the label's base
+  rate;
+* per episode (what rank prioritization sees): the Spearman correlation of the episode score (sum of its step scores)
+  with the number of influence steps and with the number of moved-object steps, the ROC-AUC of the episode score for
+  "the achieved goal rose by ``--rise-threshold``" (Fetch: the object was lifted), and the share of such episodes
+  among the 10 % highest-scoring episodes against their share among all.
+
+::
+
+    python benchmarks/in_run_influence.py --model-runs results/sample_efficiency_pickandplace/runs/*cai* \\
+        --policy-runs results/sample_efficiency_pickandplace/runs/FetchPickAndPlace-v4_her_s0 --episodes 200 \\
+        --random-episodes 100 --json results/sample_efficiency_pickandplace/in_run_influence.json
+    python benchmarks/in_run_influence.py --smoke     # seconds: a tiny 1D-Slide run, trained on the spot
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import influence_data as idata
+
+from sb3_cai import CAIModel, CAIScorer
+from sb3_cai.config import load_yaml
+from sb3_cai.training import CONFIG_FILE, STATE_FILE, agent_class, ensure_env_registered, make_vec_env
+
+#: Object displacement per step (achieved-goal units) above which the object counts as moved.
+MOVED_THRESHOLD = 1e-3
+
+
+def checkpoint_episodes(run_dir: Path) -> int:
+    """Episodes the run's checkpoint had trained (``checkpoint/state.json``)."""
+    return int(json.loads((run_dir / "checkpoint" / STATE_FILE).read_text())["episodes_done"])
+
+
+def load_cai_model(run_dir: Path) -> CAIModel:
+    """The forward model of a run's checkpoint (``checkpoint/cai_model.pt``), on the CPU, in eval mode."""
+    path = run_dir / "checkpoint" / "cai_model.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a checkpointed CAI run")
+    state = th.load(path, map_location="cpu", weights_only=True)
+    model = CAIModel.from_kwargs(state["model_kwargs"])
+    model.load_state_dict(state["model_state"])
+    return model.eval()
+
+
+def load_policy(run_dir: Path, noise_std: float, seed: int) -> idata.AgentPolicy:
+    """The checkpointed agent of a run, on raw observations (its VecNormalize statistics), with Gaussian noise."""
+    config = load_yaml(run_dir / CONFIG_FILE)
+    checkpoint = run_dir / "checkpoint"
+    env = make_vec_env(config)  # HER buffers need an env to load; the agent only acts on our raw observations below
+    agent = agent_class(config).load(checkpoint / "model.zip", env=env, device="cpu")
+    env.close()
+    with open(checkpoint / "vecnormalize.pkl", "rb") as f:
+        vecnorm = pickle.load(f)
+    return idata.AgentPolicy(agent, vecnorm.obs_rms, vecnorm.clip_obs, vecnorm.epsilon, noise_std, seed)
+
+
+def labelled_env(env_id: str) -> gym.Env:
+    """The env whose steps carry exact ``info["has_influence"]`` labels."""
+    ensure_env_registered(env_id)
+    if env_id.endswith("OneDSlide-v0"):
+        return gym.make(env_id)
+    from cai_envs import InfluenceLabelWrapper
+
+    return InfluenceLabelWrapper(gym.make(env_id))
+
+
+def collect(env_id: str, policies: list[idata.Policy], n_episodes: int, seed: int) -> dict[str, np.ndarray]:
+    """Labelled episodes, episode ``i`` with ``policies[i % len(policies)]`` (see ``influence_data.rollout``)."""
+    env = labelled_env(env_id)
+    try:
+        return idata.rollout(env, policies, n_episodes, seed)
+    finally:
+        env.close()
+
+
+def _auc(labels: np.ndarray, scores: np.ndarray) -> float:
+    from sklearn.metrics import roc_auc_score
+
+    return float(roc_auc_score(labels, scores)) if 0 < labels.sum() < labels.size else float("nan")
+
+
+def evaluate(
+    model: CAIModel,
+    action_space: gym.spaces.Box,
+    data: dict[str, np.ndarray],
+    rise_threshold: float,
+    n_actions: int = 32,
+    seed: int = 0,
+) -> dict[str, float]:
+    """
+    Step- and episode-level figures of one model on labelled episodes (see the module docstring).
+
+    :param model: The forward model.
+    :param action_space: The env's action space (the scorer's uniform actions).
+    :param data: Output of :func:`collect`: ``obs`` (E, T+1, obs_dim), ``achieved_goal`` (E, T+1, goal_dim),
+        ``has_influence`` (E, T).
+    :param rise_threshold: Rise of the last achieved-goal coordinate above its first value that counts as lifted.
+    :param n_actions: K of the scorer.
+    :param seed: Seed of the scorer's actions.
+    :return: Figures by name.
+    """
+    from scipy.stats import spearmanr
+    from sklearn.metrics import average_precision_score
+
+    obs, goals, labels = data["obs"], data["achieved_goal"], data["has_influence"].astype(bool)
+    n_episodes, n_steps = labels.shape
+    scorer = CAIScorer(model, action_space, n_actions=n_actions, seed=seed)
+    scores = scorer(obs[:, :-1].reshape(n_episodes * n_steps, -1)).reshape(n_episodes, n_steps)
+    moved = np.linalg.norm(np.diff(goals, axis=1), axis=-1) >= MOVED_THRESHOLD
+    risen = goals[:, 1:, -1].max(axis=1) - goals[:, 0, -1] >= rise_threshold
+    episode_scores = scores.sum(axis=1)
+    top = np.argsort(-episode_scores, kind="stable")[: max(1, n_episodes // 10)]
+
+    def spearman(values: np.ndarray) -> float:
+        return float(spearmanr(episode_scores, values).statistic) if np.ptp(values) > 0 else float("nan")
+
+    flat_labels, flat_scores = labels.ravel(), scores.ravel()
+    return {
+        "n_episodes": float(n_episodes),
+        "n_steps": float(labels.size),
+        "influence_share": float(flat_labels.mean()),
+        "step_roc_auc": _auc(flat_labels, flat_scores),
+        "step_average_precision": float(average_precision_score(flat_labels, flat_scores))
+        if flat_labels.any()
+        else float("nan"),
+        "episode_spearman_influence_steps": spearman(labels.sum(axis=1)),
+        "episode_spearman_moved_steps": spearman(moved.sum(axis=1)),
+        "risen_episode_share": float(risen.mean()),
+        "episode_roc_auc_risen": _auc(risen, episode_scores),
+        "top_decile_risen_share": float(risen[top].mean()),
+        "top_decile_influence_steps": float(labels[top].sum(axis=1).mean()),
+        "mean_influence_steps": float(labels.sum(axis=1).mean()),
+        "top_decile_moved_steps": float(moved[top].sum(axis=1).mean()),
+        "mean_moved_steps": float(moved.sum(axis=1).mean()),
+    }
+
+
+def format_table(results: dict[str, dict[str, float]]) -> str:
+    """:return: A Markdown table, one row per evaluated model."""
+    lines = [
+        "| model of run | steps (influence share) | step ROC-AUC / AP | episode score vs influence / moved steps "
+        "(Spearman) | lifted episodes: share / ROC-AUC of the score / share in top 10 % | influence steps per episode: "
+        "all / top 10 % |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, f in results.items():
+        lines.append(
+            f"| {name} ({f['checkpoint_episodes']:.0f} episodes) | {f['n_steps']:.0f} ({f['influence_share']:.3f}) | "
+            f"{f['step_roc_auc']:.3f} / "
+            f"{f['step_average_precision']:.3f} | {f['episode_spearman_influence_steps']:.2f} / "
+            f"{f['episode_spearman_moved_steps']:.2f} | {f['risen_episode_share']:.3f} / {f['episode_roc_auc_risen']:.3f} / "
+            f"{f['top_decile_risen_share']:.3f} | {f['mean_influence_steps']:.1f} / {f['top_decile_influence_steps']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def run(
+    model_runs: list[Path],
+    policy_runs: list[Path],
+    episodes: int,
+    random_episodes: int,
+    noise_std: float,
+    rise_threshold: float,
+    seed: int,
+) -> dict[str, Any]:
+    """Collect the labelled episodes once and evaluate every model on them; returns the figures and the set-up."""
+    config = load_yaml(model_runs[0] / CONFIG_FILE)
+    env_id = config["env"]
+    for run_dir in [*model_runs, *policy_runs]:
+        other = load_yaml(run_dir / CONFIG_FILE)["env"]
+        if other != env_id:
+            raise ValueError(f"{run_dir} trained on {other!r}, not on {env_id!r} like {model_runs[0]}")
+    ensure_env_registered(env_id)
+    probe = gym.make(env_id)
+    action_space = probe.action_space
+    probe.close()
+    assert isinstance(action_space, gym.spaces.Box)
+    parts = []
+    if episodes:
+        if not policy_runs:
+            raise ValueError("--episodes > 0 needs --policy-runs (the agents that act)")
+        policies: list[idata.Policy] = [load_policy(r, noise_std, seed + i) for i, r in enumerate(policy_runs)]
+        parts.append(collect(env_id, policies, episodes, seed))
+    if random_episodes:
+        parts.append(collect(env_id, [idata.random_policy(action_space, seed)], random_episodes, seed + 10_000))
+    if not parts:
+        raise ValueError("Nothing to evaluate: --episodes and --random-episodes are both 0")
+    data = {key: np.concatenate([part[key] for part in parts]) for key in ("obs", "achieved_goal", "has_influence")}
+    results = {}
+    for run_dir in model_runs:
+        results[run_dir.name] = evaluate(load_cai_model(run_dir), action_space, data, rise_threshold, seed=seed)
+        results[run_dir.name]["checkpoint_episodes"] = float(checkpoint_episodes(run_dir))
+    setup = {
+        "env": env_id,
+        "policy_runs": [str(r) for r in policy_runs],
+        "policy_checkpoint_episodes": [checkpoint_episodes(r) for r in policy_runs],
+        "episodes": episodes,
+        "random_episodes": random_episodes,
+        "noise_std": noise_std,
+        "rise_threshold": rise_threshold,
+        "seed": seed,
+    }
+    return {"setup": setup, "models": results}
+
+
+def smoke() -> dict[str, Any]:
+    """Train a tiny 1D-Slide CAI run (seconds) and evaluate its model on a few episodes of its own agent."""
+    from sb3_cai.config import parse_overrides
+    from sb3_cai.presets import make_config
+    from sb3_cai.training import train
+
+    overrides = [
+        "episodes=20", "agent.warmup_episodes=5", "agent.gradient_steps=2", "agent.batch_size=64",
+        "agent.net_arch=[32, 32]", "cai.hidden_sizes=[32, 32]", "cai.schedule=[[0, 30, 0.0]]", "cai.first_round=10",
+        "cai.train_every=5", "cai.n_actions=8", "cai.model_batch_size=128", "eval.every_episodes=10", "progress_bar=false",
+        "eval.n_episodes=2", "checkpoint.every_episodes=10",
+    ]  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        config = make_config("cai-prio", "OneDSlide-v0", overrides=parse_overrides(overrides))
+        run_dir = train(config, log_dir=tmp, verbose=0)
+        return run([run_dir], [run_dir], episodes=4, random_episodes=4, noise_std=0.2, rise_threshold=0.5, seed=0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model-runs", type=Path, nargs="+", help="runs whose checkpointed CAI model is evaluated")
+    parser.add_argument("--policy-runs", type=Path, nargs="*", default=[], help="runs whose agents collect the episodes")
+    parser.add_argument("--episodes", type=int, default=200, help="episodes of the agents (alternating)")
+    parser.add_argument("--random-episodes", type=int, default=100, help="episodes of uniform random actions")
+    parser.add_argument("--noise", type=float, default=0.2, help="std of the Gaussian noise on the agents' actions")
+    parser.add_argument("--rise-threshold", type=float, default=0.02, help="achieved-goal rise counted as lifted")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
+    parser.add_argument("--smoke", action="store_true", help="tiny 1D-Slide run, seconds")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    if args.smoke:
+        output = smoke()
+    else:
+        if not args.model_runs:
+            parser.error("--model-runs is required (or --smoke)")
+        model_runs = [r for r in args.model_runs if r.is_dir()]
+        output = run(model_runs, [r for r in args.policy_runs if r.is_dir()], args.episodes, args.random_episodes,
+                     args.noise, args.rise_threshold, args.seed)  # fmt: skip
+    print(json.dumps(output["setup"]))
+    print(format_table(output["models"]))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(output, indent=1))
+
+
+if __name__ == "__main__":
+    main()

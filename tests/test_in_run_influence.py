@@ -1,0 +1,90 @@
+"""benchmarks/in_run_influence.py: the figures against brute force on a model with a known influence, and the smoke run."""
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from helpers import load_benchmark
+from scipy import stats
+from sklearn.metrics import average_precision_score, roc_auc_score
+from torch import nn
+
+script = load_benchmark("in_run_influence")
+
+
+class GainModel(nn.Module):
+    """mean = obs[0] · action (the action's influence grows with the first observation dimension), var = 1."""
+
+    obs_dim, action_dim = 2, 1
+
+    def forward(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        mean = obs[:, :1] * action
+        return mean, th.ones_like(mean)
+
+
+def synthetic_episodes(rng: np.random.Generator, n_episodes: int = 40, n_steps: int = 6) -> dict[str, np.ndarray]:
+    gain = rng.uniform(0, 1, (n_episodes, n_steps + 1))
+    obs = np.stack([gain, rng.normal(size=gain.shape)], axis=-1).astype(np.float32)
+    goals = np.zeros((n_episodes, n_steps + 1, 3), dtype=np.float32)
+    rise = rng.uniform(0, 0.04, n_episodes)
+    goals[:, 1:, 2] = rise[:, None] * np.linspace(0, 1, n_steps)[None]  # height rises to `rise` at the last step
+    goals[:, 1:, 0] = np.cumsum(rng.random((n_episodes, n_steps)) < 0.3, axis=1) * 0.01  # moves 1 cm in ~30 % of steps
+    return {"obs": obs, "achieved_goal": goals, "has_influence": gain[:, :-1] > 0.6}
+
+
+def test_figures_against_brute_force() -> None:
+    rng = np.random.default_rng(0)
+    data = synthetic_episodes(rng)
+    box = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+    figures = script.evaluate(GainModel(), box, data, rise_threshold=0.02, n_actions=16, seed=3)
+    labels = data["has_influence"]
+    gain = data["obs"][:, :-1, 0]
+    # CAI grows with |gain| (the spread of the K predicted means) but is estimated from K random actions per state,
+    # so recompute the scores the way the script does: same scorer, same seed.
+    scorer = script.CAIScorer(GainModel(), box, n_actions=16, seed=3)
+    scores = scorer(data["obs"][:, :-1].reshape(-1, 2)).reshape(gain.shape)
+    assert stats.spearmanr(scores.ravel(), gain.ravel()).statistic > 0.9
+    assert figures["step_roc_auc"] == pytest.approx(roc_auc_score(labels.ravel(), scores.ravel()))
+    assert figures["step_average_precision"] == pytest.approx(average_precision_score(labels.ravel(), scores.ravel()))
+    assert figures["step_roc_auc"] > 0.9
+    assert figures["influence_share"] == pytest.approx(labels.mean())
+    episode = scores.sum(axis=1)
+    risen = data["achieved_goal"][:, -1, 2] >= 0.02
+    moved = np.linalg.norm(np.diff(data["achieved_goal"], axis=1), axis=-1) >= 1e-3
+    assert figures["risen_episode_share"] == pytest.approx(risen.mean())
+    assert figures["episode_roc_auc_risen"] == pytest.approx(roc_auc_score(risen, episode))
+    assert figures["episode_spearman_influence_steps"] == pytest.approx(stats.spearmanr(episode, labels.sum(1)).statistic)
+    assert figures["episode_spearman_moved_steps"] == pytest.approx(stats.spearmanr(episode, moved.sum(1)).statistic)
+    top = np.argsort(-episode)[:4]  # 10 % of 40 episodes
+    assert figures["top_decile_risen_share"] == pytest.approx(risen[top].mean())
+    assert figures["top_decile_influence_steps"] == pytest.approx(labels[top].sum(1).mean())
+    assert figures["mean_moved_steps"] == pytest.approx(moved.sum(1).mean())
+
+
+def test_run_rejects_missing_policies_and_mixed_envs(tmp_path: Path) -> None:
+    for name, env in (("a", "OneDSlide-v0"), ("b", "FetchPush-v4")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.yaml").write_text(f"env: {env}\n")
+    with pytest.raises(ValueError, match="trained on 'FetchPush-v4', not on 'OneDSlide-v0'"):
+        script.run([tmp_path / "a", tmp_path / "b"], [], 0, 1, 0.2, 0.02, 0)
+    with pytest.raises(ValueError, match="needs --policy-runs"):
+        script.run([tmp_path / "a"], [], 2, 0, 0.2, 0.02, 0)
+    with pytest.raises(FileNotFoundError, match="not a checkpointed CAI run"):
+        script.load_cai_model(tmp_path / "a")
+
+
+def test_smoke_trains_a_run_and_writes_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
+    out = tmp_path / "out.json"
+    monkeypatch.setattr(sys, "argv", ["in_run_influence.py", "--smoke", "--json", str(out)])
+    script.main()
+    written = json.loads(out.read_text())
+    (figures,) = written["models"].values()
+    assert figures["n_episodes"] == 8 and figures["n_steps"] == 8 * 30  # 1D-Slide: 30 steps per episode
+    assert 0 <= figures["step_roc_auc"] <= 1 and 0 < figures["influence_share"] < 1
+    assert figures["checkpoint_episodes"] == 20
+    assert "| OneDSlide-v0_cai-prio_s0 (20 episodes) |" in capsys.readouterr().out
