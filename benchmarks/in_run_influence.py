@@ -152,6 +152,9 @@ def evaluate(
         "mean_influence_steps": float(labels.sum(axis=1).mean()),
         "top_decile_moved_steps": float(moved[top].sum(axis=1).mean()),
         "mean_moved_steps": float(moved.sum(axis=1).mean()),
+        # Influence without movement: the agent could have changed the object, and the object stayed where it was.
+        "top_decile_unmoved_influence_steps": float((labels & ~moved)[top].sum(axis=1).mean()),
+        "mean_unmoved_influence_steps": float((labels & ~moved).sum(axis=1).mean()),
     }
 
 
@@ -160,8 +163,8 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
     lines = [
         "| model of run | steps (influence share) | step ROC-AUC / AP | episode score vs influence / moved steps "
         "(Spearman) | lifted episodes: share / ROC-AUC of the score / share in top 10 % | influence steps per episode: "
-        "all / top 10 % |",
-        "|---|---|---|---|---|---|",
+        "all / top 10 % | … of them with the object unmoved: all / top 10 % |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, f in results.items():
         lines.append(
@@ -169,7 +172,8 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
             f"{f['step_roc_auc']:.3f} / "
             f"{f['step_average_precision']:.3f} | {f['episode_spearman_influence_steps']:.2f} / "
             f"{f['episode_spearman_moved_steps']:.2f} | {f['risen_episode_share']:.3f} / {f['episode_roc_auc_risen']:.3f} / "
-            f"{f['top_decile_risen_share']:.3f} | {f['mean_influence_steps']:.1f} / {f['top_decile_influence_steps']:.1f} |"
+            f"{f['top_decile_risen_share']:.3f} | {f['mean_influence_steps']:.1f} / {f['top_decile_influence_steps']:.1f} | "
+            f"{f['mean_unmoved_influence_steps']:.1f} / {f['top_decile_unmoved_influence_steps']:.1f} |"
         )
     return "\n".join(lines)
 

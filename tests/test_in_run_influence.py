@@ -64,6 +64,9 @@ def test_figures_against_brute_force() -> None:
     assert figures["top_decile_risen_share"] == pytest.approx(risen[top].mean())
     assert figures["top_decile_influence_steps"] == pytest.approx(labels[top].sum(1).mean())
     assert figures["mean_moved_steps"] == pytest.approx(moved.sum(1).mean())
+    unmoved_influence = labels & ~moved
+    assert figures["mean_unmoved_influence_steps"] == pytest.approx(unmoved_influence.sum(1).mean())
+    assert figures["top_decile_unmoved_influence_steps"] == pytest.approx(unmoved_influence[top].sum(1).mean())
 
 
 def test_run_rejects_missing_policies_and_mixed_envs(tmp_path: Path) -> None:
