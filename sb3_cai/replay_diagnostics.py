@@ -115,6 +115,15 @@ def _episode_ages(buffer: HerReplayBuffer, start_rows: np.ndarray) -> np.ndarray
     return (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1
 
 
+def _episode_sampling_mass(buffer: HerReplayBuffer, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per finished episode (table order), its sampling mass under uniform replay and under the buffer's priorities."""
+    # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
+    uniform = lengths / lengths.sum()
+    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
+        return uniform, np.asarray(buffer.episode_priorities(), dtype=np.float64)
+    return uniform, uniform
+
+
 def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, with_scores: bool = True) -> ReplayDiagnostics:
     """
     Measure how the buffer's sampling distribution relates to the steps in which the achieved goal moved.
@@ -133,11 +142,7 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
     moved_counts = episode_sums(moved, start_rows, env_indices, lengths)
     n_transitions = int(lengths.sum())
     moved_share = float(moved_counts.sum() / n_transitions)
-    # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
-    uniform = lengths / n_transitions
-    priorities = uniform
-    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
-        priorities = np.asarray(buffer.episode_priorities(), dtype=np.float64)
+    uniform, priorities = _episode_sampling_mass(buffer, lengths)
     replay_share = float(np.sum(priorities * moved_counts / lengths))
     ages = _episode_ages(buffer, start_rows)
     top = np.argsort(-priorities, kind="stable")[:10]
@@ -217,10 +222,17 @@ def episode_goal_rise(buffer: HerReplayBuffer, axis: int = -1) -> np.ndarray:
     """
     if not isinstance(buffer, HerReplayBuffer):
         raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    return _goal_rise(buffer, axis, start_rows, env_indices, lengths)
+
+
+def _goal_rise(
+    buffer: HerReplayBuffer, axis: int, start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray
+) -> np.ndarray:
+    """:func:`episode_goal_rise` for the given episodes (from :func:`_finished_episodes`)."""
     goal_dim = buffer.observations["achieved_goal"].shape[-1]
     if not -goal_dim <= axis < goal_dim:
         raise ValueError(f"axis {axis} is out of range for a {goal_dim}-dim achieved goal")
-    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
     if start_rows.shape[0] == 0:
         return np.zeros(0, dtype=np.float64)
     rows, cols = episode_cells(start_rows, env_indices, lengths, buffer.buffer_size)
@@ -243,14 +255,13 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
     """
     if not np.isfinite(rise_threshold) or rise_threshold <= 0:
         raise ValueError(f"rise_threshold must be a finite distance > 0, got {rise_threshold!r}")
-    rise = episode_goal_rise(buffer, axis)
+    if not isinstance(buffer, HerReplayBuffer):
+        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    rise = _goal_rise(buffer, axis, start_rows, env_indices, lengths)
     if rise.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
-    _, _, lengths, _ = _finished_episodes(buffer)
-    uniform = lengths / lengths.sum()
-    priorities = uniform
-    if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
-        priorities = np.asarray(buffer.episode_priorities(), dtype=np.float64)
+    uniform, priorities = _episode_sampling_mass(buffer, lengths)
     risen = rise >= rise_threshold
     n_top = rise.shape[0] // 10
     top = np.argsort(-priorities, kind="stable")[:n_top]
