@@ -74,19 +74,9 @@ def load_policy(run_dir: Path, noise_std: float, seed: int) -> idata.AgentPolicy
     return idata.AgentPolicy(agent, vecnorm.obs_rms, vecnorm.clip_obs, vecnorm.epsilon, noise_std, seed)
 
 
-def labelled_env(env_id: str) -> gym.Env:
-    """The env whose steps carry exact ``info["has_influence"]`` labels."""
-    ensure_env_registered(env_id)
-    if env_id.endswith("OneDSlide-v0"):
-        return gym.make(env_id)
-    from cai_envs import InfluenceLabelWrapper
-
-    return InfluenceLabelWrapper(gym.make(env_id))
-
-
 def collect(env_id: str, policies: list[idata.Policy], n_episodes: int, seed: int) -> dict[str, np.ndarray]:
     """Labelled episodes, episode ``i`` with ``policies[i % len(policies)]`` (see ``influence_data.rollout``)."""
-    env = labelled_env(env_id)
+    env = idata.make_labelled_env(env_id)
     try:
         return idata.rollout(env, policies, n_episodes, seed)
     finally:

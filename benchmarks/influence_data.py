@@ -154,7 +154,8 @@ def log(message: str) -> None:
 
 
 def make_plain_env(env_id: str) -> gym.Env:
-    """The environment without labels (agent training and evaluation)."""
+    """The environment without labels (agent training and evaluation); ``cai_envs:`` in front of the id is optional."""
+    env_id = env_id.removeprefix("cai_envs:")
     if env_id in ("OneDSlide-v0", "FetchRotTable-v0"):
         return gym.make(f"cai_envs:{env_id}")
     import gymnasium_robotics
@@ -163,14 +164,14 @@ def make_plain_env(env_id: str) -> gym.Env:
     return gym.make(env_id)
 
 
-def make_labelled_env(plan: DataPlan) -> gym.Env:
+def make_labelled_env(env_id: str) -> gym.Env:
     """The environment whose ``info`` carries exact ``has_influence`` and ``is_contact`` labels.
 
     1D-Slide labels its own steps; Fetch goes through ``cai_envs.InfluenceLabelWrapper`` with its defaults (17
     probe actions, tolerance 1e-4 m, the exact contact screen and early exit, which change no label).
     """
-    env = make_plain_env(plan.env_id)
-    if plan.env_id == "OneDSlide-v0":
+    env = make_plain_env(env_id)
+    if env_id.removeprefix("cai_envs:") == "OneDSlide-v0":
         return env  # OneDSlideEnv labels its own steps exactly
     from cai_envs import InfluenceLabelWrapper
 
@@ -468,7 +469,7 @@ def collect_split(cache: Path, plan: DataPlan, split: str, parts: tuple[str, ...
                 continue
             n = min(plan.chunk_episodes, part.n_episodes - chunk * plan.chunk_episodes)
             seed = part.seed + chunk
-            env = make_labelled_env(plan)
+            env = make_labelled_env(plan.env_id)
             t0 = time.time()
             if part.name == "random":
                 policies, snapshot_eps = [random_policy(env.action_space, seed)], np.full(n, -1)

@@ -60,7 +60,7 @@ def transitions(data: dict[str, np.ndarray], episodes: np.ndarray) -> tuple[np.n
 
 def smoke_data() -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Tiny labelled random-policy train (60 episodes) and test (40 episodes) sets of 1D-Slide."""
-    env = idata.make_labelled_env(idata.make_plan("OneDSlide-v0", smoke=True))
+    env = idata.make_labelled_env("OneDSlide-v0")
     policy = idata.random_policy(env.action_space, seed=0)
     train, test = idata.rollout(env, [policy], 60, seed=1), idata.rollout(env, [policy], 40, seed=2)
     train["source"] = np.zeros(60, dtype=int)
