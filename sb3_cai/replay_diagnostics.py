@@ -18,8 +18,16 @@ from stable_baselines3 import HerReplayBuffer
 from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
 
 
+class _FloatFields:
+    """Mixin for the frozen dataclasses below whose fields are all numbers."""
+
+    def as_dict(self) -> dict[str, float]:
+        """:return: The fields as a plain dictionary (JSON-friendly)."""
+        return {key: float(value) for key, value in asdict(self).items()}  # type: ignore[call-overload]  # subclasses are dataclasses
+
+
 @dataclass(frozen=True)
-class ReplayDiagnostics:
+class ReplayDiagnostics(_FloatFields):
     """
     Where the replay of a buffer goes, measured against "the achieved goal moved in this step".
 
@@ -58,10 +66,6 @@ class ReplayDiagnostics:
     top10_moved_steps: float
     score_moved_spearman: float
     score_moved_roc_auc: float
-
-    def as_dict(self) -> dict[str, float]:
-        """:return: The fields as a plain dictionary (JSON-friendly)."""
-        return {key: float(value) for key, value in asdict(self).items()}
 
 
 def moved_steps(buffer: HerReplayBuffer, threshold: float = 1e-3) -> np.ndarray:
@@ -179,7 +183,7 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
 
 
 @dataclass(frozen=True)
-class GoalRiseDiagnostics:
+class GoalRiseDiagnostics(_FloatFields):
     """
     How much replay goes to the episodes in which one coordinate of the achieved goal rose: in Fetch (achieved goal =
     the object's position, last axis = height) the episodes in which the robot lifted the object, the skill that
@@ -205,10 +209,6 @@ class GoalRiseDiagnostics:
     replay_risen_mass: float
     top_decile_mass: float
     top_decile_risen_share: float
-
-    def as_dict(self) -> dict[str, float]:
-        """:return: The fields as a plain dictionary (JSON-friendly)."""
-        return {key: float(value) for key, value in asdict(self).items()}
 
 
 def episode_goal_rise(buffer: HerReplayBuffer, axis: int = -1) -> np.ndarray:
@@ -278,7 +278,7 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
 
 
 @dataclass(frozen=True)
-class ActionSaturation:
+class ActionSaturation(_FloatFields):
     """
     How often the stored actions sit at the bounds of the action space: the symptom of a saturated DDPG actor (its
     tanh output pinned at ±1, so that exploration noise is clipped away), which the paper's action L2 penalty prevents.
@@ -294,10 +294,6 @@ class ActionSaturation:
     n_transitions: int
     bound_share: float
     mean_abs_action: float
-
-    def as_dict(self) -> dict[str, float]:
-        """:return: The fields as a plain dictionary (JSON-friendly)."""
-        return {key: float(value) for key, value in asdict(self).items()}
 
 
 def action_saturation(
