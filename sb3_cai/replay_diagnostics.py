@@ -68,6 +68,12 @@ class ReplayDiagnostics(_FloatFields):
     score_moved_roc_auc: float
 
 
+def _check_her_buffer(buffer: object) -> None:
+    """Raise ``TypeError`` unless ``buffer`` is a ``HerReplayBuffer`` (which includes :class:`~sb3_cai.CAIHerReplayBuffer`)."""
+    if not isinstance(buffer, HerReplayBuffer):
+        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+
+
 def moved_steps(buffer: HerReplayBuffer, threshold: float = 1e-3) -> np.ndarray:
     """
     Per storage cell, whether the achieved goal moved by at least ``threshold`` from ``observations`` to
@@ -77,8 +83,7 @@ def moved_steps(buffer: HerReplayBuffer, threshold: float = 1e-3) -> np.ndarray:
     :param threshold: Distance in achieved-goal units (metres in Fetch), > 0.
     :return: Boolean array (buffer_size, n_envs); cells that hold no finished episode's transition are ``False``.
     """
-    if not isinstance(buffer, HerReplayBuffer):
-        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    _check_her_buffer(buffer)
     if not np.isfinite(threshold) or threshold <= 0:
         raise ValueError(f"threshold must be a finite distance > 0, got {threshold!r}")
     change = buffer.next_observations["achieved_goal"] - buffer.observations["achieved_goal"]
@@ -220,8 +225,7 @@ def episode_goal_rise(buffer: HerReplayBuffer, axis: int = -1) -> np.ndarray:
     :param axis: The achieved-goal coordinate (negative values count from the end).
     :return: Float array, one value per episode (≥ 0 once the coordinate does not fall; can be negative).
     """
-    if not isinstance(buffer, HerReplayBuffer):
-        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    _check_her_buffer(buffer)
     start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
     return _goal_rise(buffer, axis, start_rows, env_indices, lengths)
 
@@ -255,8 +259,7 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
     """
     if not np.isfinite(rise_threshold) or rise_threshold <= 0:
         raise ValueError(f"rise_threshold must be a finite distance > 0, got {rise_threshold!r}")
-    if not isinstance(buffer, HerReplayBuffer):
-        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    _check_her_buffer(buffer)
     start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
     rise = _goal_rise(buffer, axis, start_rows, env_indices, lengths)
     if rise.shape[0] == 0:
@@ -307,8 +310,7 @@ def action_saturation(
     :param tolerance: Distance to ±1 that counts as at the bound, in ``[0, 1)``.
     :return: See :class:`ActionSaturation`.
     """
-    if not isinstance(buffer, HerReplayBuffer):
-        raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
+    _check_her_buffer(buffer)
     if not 0 <= tolerance < 1:
         raise ValueError(f"tolerance must be in [0, 1), got {tolerance!r}")
     if newest_episodes is not None and newest_episodes < 1:
