@@ -12,6 +12,7 @@ the exploration callback finds the scorer on ``model.replay_buffer.score_fn`` on
 """
 
 import copy
+import json
 import os
 import time
 from collections import deque
@@ -29,6 +30,7 @@ from sb3_cai.influence import buffer_data
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer
+from sb3_cai.random_state import generator_state, set_generator_state
 from sb3_cai.replay_diagnostics import replay_diagnostics
 from sb3_cai.schedule import CAITrainingSchedule
 
@@ -207,6 +209,7 @@ class CAIModelTrainingCallback(BaseCallback):
         self.last_round_metrics: dict[str, float] = {}
         self._episodes_at_last_check = 0
         self._pending_optimizer_state: dict[str, Any] | None = None
+        self._pending_rng_states: dict[str, Any] = {}
         self._labelled_obs: deque[np.ndarray] = deque(maxlen=label_window)
         self._labels: deque[bool] = deque(maxlen=label_window)
 
@@ -262,6 +265,18 @@ class CAIModelTrainingCallback(BaseCallback):
             if self._pending_optimizer_state is not None:
                 self.trainer.load_optimizer_state(self._pending_optimizer_state)
         self._pending_optimizer_state = None
+        for name, rng in self._generators().items():
+            if name in self._pending_rng_states:
+                set_generator_state(rng, self._pending_rng_states.pop(name))
+
+    def _generators(self) -> dict[str, np.random.Generator]:
+        """The callback's own generator and those of its scorer and trainer (where they have one)."""
+        generators = {"callback": self._rng}
+        for name, owner in (("scorer", self.scorer), ("trainer", self.trainer)):
+            rng = getattr(owner, "rng", None)
+            if isinstance(rng, np.random.Generator):
+                generators[name] = rng
+        return generators
 
     def _init_callback(self) -> None:
         self._check_spaces()  # fail early with a clear message: spaces first, they are the likelier mistake
@@ -480,7 +495,12 @@ class CAIModelTrainingCallback(BaseCallback):
         from sklearn.metrics import average_precision_score, roc_auc_score
 
         assert self.scorer is not None
+        # A diagnostic must not change what training draws: the scorer's generator is put back afterwards.
+        rng = getattr(self.scorer, "rng", None)
+        saved = generator_state(rng) if isinstance(rng, np.random.Generator) else None
         scores = np.asarray(self.scorer(np.stack(self._labelled_obs)), dtype=np.float64)
+        if saved is not None:
+            set_generator_state(rng, saved)  # type: ignore[arg-type]
         return {
             "roc_auc": float(roc_auc_score(labels, scores)),
             "average_precision": float(average_precision_score(labels, scores)),
@@ -492,8 +512,10 @@ class CAIModelTrainingCallback(BaseCallback):
         """
         Write what resuming needs next to the SB3 zip (e.g. ``run/model.zip`` + ``run/cai_model.pt``): the model's
         constructor arguments and weights (BatchNorm statistics included), the optimizer state, the schedule and the
-        position in it (episode counter, rounds, last full rescore). The replay buffer (with its scores) is saved by
-        SB3's ``model.save_replay_buffer``.
+        position in it (episode counter, rounds, last full rescore), the states of the callback's, the scorer's and
+        the trainer's own generators, so that a resumed run draws the same candidates and minibatches as an
+        uninterrupted one, and the window of labelled states of the ROC-AUC / AP diagnostics. The replay buffer (with
+        its scores) is saved by SB3's ``model.save_replay_buffer``.
 
         :param path: file to write (``torch.save`` format, loadable with ``weights_only=True``)
         """
@@ -513,6 +535,11 @@ class CAIModelTrainingCallback(BaseCallback):
                 "train_seconds": self.train_seconds,
                 "rescore_seconds": self.rescore_seconds,
             },
+            # JSON: the bit-generator states hold 128-bit integers, which weights_only loading does not accept.
+            "rng_states": json.dumps({name: generator_state(rng) for name, rng in self._generators().items()}),
+            # The window of labelled states that the ROC-AUC / AP diagnostics score after each round.
+            "labelled_obs": th.from_numpy(np.stack(self._labelled_obs)) if self._labelled_obs else th.empty(0),
+            "labels": th.tensor(list(self._labels), dtype=th.bool),
         }
         th.save(state, path)
 
@@ -535,6 +562,15 @@ class CAIModelTrainingCallback(BaseCallback):
             model.to(self.device)
         self.cai_model, self.scorer, self.trainer = model, None, None
         self._pending_optimizer_state = state["optimizer_state"]
+        # Files written before the generators were saved have none: those generators keep their seeded state.
+        self._pending_rng_states = json.loads(state["rng_states"]) if "rng_states" in state else {}
+        if "callback" in self._pending_rng_states:
+            set_generator_state(self._rng, self._pending_rng_states.pop("callback"))
+        self._labelled_obs.clear()
+        self._labels.clear()
+        if "labels" in state and len(state["labels"]) > 0:
+            self._labelled_obs.extend(state["labelled_obs"].numpy())
+            self._labels.extend(bool(label) for label in state["labels"].tolist())
         if load_schedule:
             self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
         counters = state["counters"]

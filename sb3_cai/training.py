@@ -9,7 +9,7 @@ A run directory holds::
     results.csv / .json   evaluation rows: episode, timesteps, success_rate, mean_return, wall_time_s
     results_dropped.csv   (after a resume) rows evaluated after the last checkpoint of an interrupted run
     tb/                   TensorBoard event files (SB3's rollout/, train/, eval/ and sb3-cai's cai/ tags)
-    checkpoint/           model.zip, vecnormalize.pkl, cai_model.pt, replay_buffer.pkl, state.json
+    checkpoint/           model.zip, vecnormalize.pkl, cai_model.pt, replay_buffer.pkl, random_state.json, state.json
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import importlib
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -44,11 +45,25 @@ from sb3_cai.presets import (
     uses_cai_model,
     uses_regularized_ddpg,
 )
+from sb3_cai.random_state import (
+    ResetRecorder,
+    capture_global_random_state,
+    generator_state,
+    observations_equal,
+    replay_vec_env_reset,
+    restore_global_random_state,
+    restore_vec_env_random_states,
+    set_generator_state,
+    vec_env_random_states,
+    vec_env_reset_records,
+)
 
 CONFIG_FILE = "config.yaml"
 RESULTS_FILE = "results.csv"
 CHECKPOINT_DIR = "checkpoint"
 STATE_FILE = "state.json"
+#: The checkpoint file with the random-number state (see :mod:`sb3_cai.random_state`).
+RANDOM_STATE_FILE = "random_state.json"
 #: The key of ``state.json`` that marks a run stopped by ``eval.stop_at_success`` (``{"success_rate", "episode"}``).
 STOPPED_KEY = "stopped_at_success"
 
@@ -147,7 +162,7 @@ class _EnvFactory:
             from sb3_cai.wrappers import CAIBonusWrapper
 
             env = CAIBonusWrapper(env, **self.bonus_kwargs)
-        return env
+        return ResetRecorder(env)  # outermost: it sees the VecEnv's reset calls as they are made
 
 
 def make_vec_env(config: Config, *, evaluation: bool = False) -> VecEnv:
@@ -245,8 +260,13 @@ class RunCheckpointCallback(BaseCallback):
     """Save everything needed to resume every ``every_episodes`` training episodes (and at the end of training).
 
     Files go to ``checkpoint_dir``: ``model.zip`` (SB3), ``vecnormalize.pkl``, ``cai_model.pt`` (the CAI
-    training callback's state), ``replay_buffer.pkl`` (optional) and ``state.json`` (episode counter), each written to
-    a temporary name and renamed, so that an interrupted save never leaves a half-written checkpoint behind.
+    training callback's state), ``replay_buffer.pkl`` (optional), ``random_state.json`` (see
+    :mod:`sb3_cai.random_state`) and ``state.json`` (episode counter), each written to a temporary name and renamed,
+    so that an interrupted save never leaves a half-written checkpoint behind.
+
+    A checkpoint falls due at the step that finishes its episode, but is written at the start of the next rollout:
+    by then SB3 has stored that step's transition and run the episode's gradient updates, so the checkpoint holds the
+    whole episode and a resumed run continues exactly where an uninterrupted one would.
 
     :param checkpoint_dir: The folder.
     :param every_episodes: Training episodes between checkpoints.
@@ -254,7 +274,9 @@ class RunCheckpointCallback(BaseCallback):
     :param cai_callback: The CAI model-training callback whose state to save (``None`` when the run has none).
     :param episodes_done: Episodes already trained (when resuming).
     :param evaluation: The run's evaluation callback: once it has stopped training at its ``stop_at_success``,
-        ``state.json`` records that under :data:`STOPPED_KEY` (``{"success_rate", "episode"}``).
+        ``state.json`` records that under :data:`STOPPED_KEY` (``{"success_rate", "episode"}``); its env's random
+        state is saved too.
+    :param exploration: The run's active-exploration callback, whose generator's state is saved (``None``: none).
     """
 
     def __init__(
@@ -265,6 +287,7 @@ class RunCheckpointCallback(BaseCallback):
         cai_callback: BaseCallback | None = None,
         episodes_done: int = 0,
         evaluation: EpisodeEvalCallback | None = None,
+        exploration: BaseCallback | None = None,
     ) -> None:
         super().__init__(verbose=0)
         self.checkpoint_dir = Path(checkpoint_dir)
@@ -273,20 +296,42 @@ class RunCheckpointCallback(BaseCallback):
         self.cai_callback = cai_callback
         self.episodes_done = episodes_done
         self.evaluation = evaluation
+        self.exploration = exploration
         self._next = (episodes_done // every_episodes + 1) * every_episodes
+        self._due = False
 
     def _on_step(self) -> bool:
         self.episodes_done += int(np.sum(self.locals["dones"]))
         if self.episodes_done >= self._next:
             self._next = (self.episodes_done // self.every_episodes + 1) * self.every_episodes
-            self.save()
+            self._due = True  # written at the next rollout start, once the step is stored and trained on
         return True
+
+    def _on_rollout_start(self) -> None:
+        if self._due:
+            self.save()
 
     def _on_training_end(self) -> None:
         self.save()
 
+    def random_state(self) -> dict[str, Any]:
+        """What ``random_state.json`` holds: the global generators, the action space's, each training sub-env's
+        last reset, the evaluation env's generators and the exploration callback's."""
+        env = self.model.get_env()
+        assert env is not None
+        state: dict[str, Any] = {
+            "global": capture_global_random_state(),
+            "action_space": generator_state(self.model.action_space.np_random),
+            "train_env_resets": vec_env_reset_records(env),
+            "eval_env": vec_env_random_states(self.evaluation.eval_env) if self.evaluation is not None else None,
+        }
+        rng = getattr(self.exploration, "rng", None)
+        state["exploration"] = generator_state(rng) if isinstance(rng, np.random.Generator) else None
+        return state
+
     def save(self) -> None:
         """Write a complete checkpoint now."""
+        self._due = False
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         start = time.time()
         _atomic(self.checkpoint_dir / "model.zip", lambda tmp: self.model.save(tmp))
@@ -299,6 +344,8 @@ class RunCheckpointCallback(BaseCallback):
             model = self.model
             assert isinstance(model, OffPolicyAlgorithm)
             _atomic(self.checkpoint_dir / "replay_buffer.pkl", lambda tmp: model.save_replay_buffer(tmp))
+        random_state = json.dumps(self.random_state())
+        _atomic(self.checkpoint_dir / RANDOM_STATE_FILE, lambda tmp: Path(tmp).write_text(random_state))
         state: dict[str, Any] = {
             "episodes_done": self.episodes_done,
             "num_timesteps": self.model.num_timesteps,
@@ -368,7 +415,8 @@ def train(config: Config, log_dir: str | Path = "runs", run_name: str | None = N
 
 def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool = True, verbose: int = 1) -> Path:
     """Continue a checkpointed run with nothing lost: agent, normalization statistics, replay buffer with its
-    scores, CAI model and optimizer, episode counters and the results file.
+    scores, CAI model and optimizer, episode counters, the results file and the random-number state, so that the
+    resumed run continues exactly as the uninterrupted one would (see :mod:`sb3_cai.random_state`).
 
     :param run_dir: The run directory written by :func:`train`.
     :param episodes: New total budget in episodes (default: the saved configuration's).
@@ -409,11 +457,18 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
     if isinstance(env, VecNormalize):
         env = _load_vec_normalize(checkpoint / "vecnormalize.pkl", env.venv)
     try:
+        # force_reset=False keeps the saved first observation of the next episode; _continue_episode_start decides.
         agent = agent_class(config).load(
-            checkpoint / "model.zip", env=env, tensorboard_log=str(run_dir / "tb"), device=config["agent"]["device"]
+            checkpoint / "model.zip",
+            env=env,
+            tensorboard_log=str(run_dir / "tb"),
+            device=config["agent"]["device"],
+            force_reset=False,
         )
     except Exception as error:  # SB3 raises many types for a damaged zip
         raise RunError(f"Corrupt checkpoint {str(checkpoint / 'model.zip')!r}: {error}") from error
+    random_state = _load_random_state(checkpoint, verbose)
+    _continue_episode_start(agent, env, random_state)
     if (checkpoint / "replay_buffer.pkl").is_file():
         try:
             agent.load_replay_buffer(checkpoint / "replay_buffer.pkl")
@@ -427,8 +482,55 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
             training_callback.load(checkpoint / "cai_model.pt")  # type: ignore[attr-defined]
         except Exception as error:
             raise RunError(f"Corrupt CAI model checkpoint {str(checkpoint / 'cai_model.pt')!r}: {error}") from error
-    _learn(config, run_dir, agent, training_callback, exploration_callback, episodes_done=episodes_done, verbose=verbose)
+    _learn(
+        config,
+        run_dir,
+        agent,
+        training_callback,
+        exploration_callback,
+        episodes_done=episodes_done,
+        verbose=verbose,
+        random_state=random_state,
+    )
     return run_dir
+
+
+def _load_random_state(checkpoint: Path, verbose: int) -> dict[str, Any] | None:
+    """``random_state.json`` of a checkpoint; ``None`` (with a note) for checkpoints written before it existed."""
+    path = checkpoint / RANDOM_STATE_FILE
+    if not path.is_file():
+        if verbose:
+            print(f"{path} is missing (a checkpoint of an older sb3-cai): the resumed run draws new random numbers")
+        return None
+    try:
+        state = json.loads(path.read_text())
+        if not isinstance(state, dict) or not {"global", "action_space"} <= state.keys():
+            raise ValueError("expected an object with 'global' and 'action_space'")
+    except ValueError as error:
+        raise RunError(f"Corrupt random state {str(path)!r}: {error}") from error
+    return state
+
+
+def _continue_episode_start(agent: OffPolicyAlgorithm, env: VecEnv, random_state: dict[str, Any] | None) -> None:
+    """Put the fresh env where the checkpointed one was: at the start of the episode whose first observation the
+    agent saved, by replaying the recorded resets. Where that cannot be done exactly (no records, an env whose reset
+    does not depend only on its generator, a checkpoint taken in the middle of a sub-env's episode), the agent's
+    observation is dropped and SB3 starts a new episode, with a warning."""
+    records = random_state.get("train_env_resets") if random_state is not None else None
+    vec_normalize = agent.get_vec_normalize_env()
+    saved_obs = agent._last_original_obs if vec_normalize is not None else agent._last_obs
+    if records is not None and saved_obs is not None:
+        obs = replay_vec_env_reset(env, records)
+        if observations_equal(obs, saved_obs):
+            if vec_normalize is not None and isinstance(obs, (np.ndarray, dict)):
+                vec_normalize.old_obs = obs
+            return
+        warnings.warn(
+            "The env's recorded reset could not be replayed exactly (its reset does not depend on np_random alone, "
+            "or a sub-env was in the middle of an episode): the resumed run starts a new episode",
+            stacklevel=3,
+        )
+    agent._last_obs = None  # SB3 then resets the env when learn() starts
 
 
 def _load_vec_normalize(path: Path, venv: VecEnv) -> VecNormalize:
@@ -448,6 +550,7 @@ def _learn(
     exploration_callback: BaseCallback | None,
     episodes_done: int,
     verbose: int,
+    random_state: dict[str, Any] | None = None,
 ) -> None:
     horizon = episode_length(config["env"])
     remaining = config["episodes"] - episodes_done
@@ -456,6 +559,8 @@ def _learn(
             f"Run {str(run_dir)!r} already trained {episodes_done} of {config['episodes']} episodes; pass a larger --episodes"
         )
     eval_env = make_vec_env(config, evaluation=True)
+    if random_state is not None and random_state.get("eval_env") is not None:
+        restore_vec_env_random_states(eval_env, random_state["eval_env"])
     evaluation = EpisodeEvalCallback(
         eval_env,
         eval_every=config["eval"]["every_episodes"],
@@ -473,8 +578,15 @@ def _learn(
         cai_callback=training_callback,
         episodes_done=episodes_done,
         evaluation=evaluation,
+        exploration=exploration_callback,
     )
     callbacks = [cb for cb in (training_callback, exploration_callback) if cb is not None] + [evaluation, checkpoint]
+    if random_state is not None:  # last: loading the agent reseeded the global generators from the run's seed
+        restore_global_random_state(random_state["global"])
+        set_generator_state(agent.action_space.np_random, random_state["action_space"])
+        exploration_rng = getattr(exploration_callback, "rng", None)
+        if random_state.get("exploration") is not None and isinstance(exploration_rng, np.random.Generator):
+            set_generator_state(exploration_rng, random_state["exploration"])
     try:
         agent.learn(
             total_timesteps=remaining * horizon,

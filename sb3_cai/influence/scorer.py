@@ -125,6 +125,11 @@ class CAIScorer:
         self._range = self.action_space.high.astype(np.float64) - self._low
 
     @property
+    def rng(self) -> np.random.Generator:
+        """The scorer's own generator of candidate actions (checkpoints save its state)."""
+        return self._rng
+
+    @property
     def chunk_size(self) -> int:
         """States per batched forward pass (bounded memory; see :data:`AUTO_CHUNK_ROWS`)."""
         if self._chunk_size is not None:

@@ -108,6 +108,11 @@ class CAIModelTrainer:
         self.action_dim: int = int(model.action_dim)  # type: ignore[arg-type]
         self.target_scale = float(getattr(model, "target_scale", 1.0))
 
+    @property
+    def rng(self) -> np.random.Generator:
+        """The trainer's own generator of minibatch indices (checkpoints save its state)."""
+        return self._rng
+
     def load_optimizer_state(self, state: dict[str, Any]) -> None:
         """
         Restore Adam's state (e.g. from a checkpoint) and keep this trainer's choice of the fused implementation: a
