@@ -123,7 +123,9 @@ class EpisodeEvalCallback(BaseCallback):
     :param episodes_done: Episodes already trained (when resuming), so the schedule continues where it stopped.
     :param stop_at_success: Stop training (``learn()`` returns) after an evaluation that makes ``stop_consecutive``
         evaluations in a row — those of the results file included — reach this success rate; ``None``: never stop.
-        :attr:`stopped` says whether it happened.
+        :attr:`stopped` says whether it happened. ``learn()`` returns at the first step after the evaluation's
+        episode, once SB3 has stored its last transition and run its gradient updates (SB3 ends training only from
+        a step's callback, so that step is taken and not stored).
     :param stop_consecutive: How many evaluations in a row must reach ``stop_at_success``.
     :param verbose: Print each evaluation.
     """
@@ -162,6 +164,8 @@ class EpisodeEvalCallback(BaseCallback):
         self._start_time = time.time() - (self.results[-1]["wall_time_s"] if self.results else 0.0)
 
     def _on_step(self) -> bool:
+        if self.stopped:
+            return False  # the step after the stopping evaluation: its episode is stored and trained on by now
         self.episodes_done += int(np.sum(self.locals["dones"]))
         if self.episodes_done >= self._next_eval and self.n_eval_episodes > 0:
             self._next_eval = (self.episodes_done // self.eval_every + 1) * self.eval_every
@@ -173,7 +177,6 @@ class EpisodeEvalCallback(BaseCallback):
                         f"stopping at episode {self.episodes_done}: {self.stop_consecutive} evaluation(s) in a row "
                         f"reached success rate {self.stop_at_success}"
                     )
-                return False
         return True
 
     def success_reached(self) -> bool:

@@ -299,6 +299,7 @@ class RunCheckpointCallback(BaseCallback):
         self.exploration = exploration
         self._next = (episodes_done // every_episodes + 1) * every_episodes
         self._due = False
+        self._final_written = False
 
     def _on_step(self) -> bool:
         self.episodes_done += int(np.sum(self.locals["dones"]))
@@ -308,11 +309,15 @@ class RunCheckpointCallback(BaseCallback):
         return True
 
     def _on_rollout_start(self) -> None:
-        if self._due:
+        stopping = self.evaluation is not None and self.evaluation.stopped
+        if self._due or stopping:
             self.save()
+            # A stopped run takes one more step (not stored) before learn() returns: this checkpoint is its last.
+            self._final_written = stopping
 
     def _on_training_end(self) -> None:
-        self.save()
+        if not self._final_written:
+            self.save()
 
     def random_state(self) -> dict[str, Any]:
         """What ``random_state.json`` holds: the global generators, the action space's, each training sub-env's

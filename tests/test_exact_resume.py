@@ -242,3 +242,30 @@ def test_label_diagnostics_leave_the_scorers_generator_as_it_was() -> None:
     assert set(metrics) == {"roc_auc", "average_precision"} and 0.0 <= metrics["roc_auc"] <= 1.0
     assert generator_state(scorer.rng) == before
     assert scorer.rng.random() == np.random.default_rng(0).random()  # the scorer has drawn nothing yet
+
+
+def test_run_stopped_at_success_and_resumed_is_the_uninterrupted_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run that ``eval.stop_at_success`` ended, resumed once the threshold is lifted, continues exactly: its last
+    checkpoint holds the stopping episode's last transition and gradient updates."""
+    from sb3_cai import evaluation
+
+    def scripted(rates: list[float]) -> Any:
+        script = iter(rates)
+        return lambda model, env, n_episodes: (next(script), -1.0)
+
+    monkeypatch.setattr(evaluation, "evaluate_final_success", scripted([0.1, 0.9, 0.2]))
+    straight = training.train(_config("cai-prio", "OneDSlide-v0", 30), log_dir=tmp_path / "straight", verbose=0)
+    monkeypatch.setattr(evaluation, "evaluate_final_success", scripted([0.1, 0.9, 0.2]))
+    stopped = training.train(
+        _config("cai-prio", "OneDSlide-v0", 30, "eval.stop_at_success=0.8"), log_dir=tmp_path / "stopped", verbose=0
+    )
+    state = json.loads((stopped / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == 20 and state["num_timesteps"] == 20 * 30
+    assert state[training.STOPPED_KEY] == {"success_rate": 0.8, "episode": 20}
+    config = (stopped / training.CONFIG_FILE).read_text().replace("stop_at_success: 0.8", "stop_at_success: null")
+    (stopped / training.CONFIG_FILE).write_text(config)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        training.resume(stopped, progress_bar=False, verbose=0)
+    assert not [w for w in caught if "truncated" in str(w.message) or "replayed" in str(w.message)]
+    _assert_same_run(straight, stopped, cai=True)
