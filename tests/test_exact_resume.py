@@ -99,8 +99,9 @@ def test_resumed_cai_all_run_is_the_uninterrupted_run(tmp_path: Path) -> None:
     assert json.loads((resumed / "checkpoint" / "state.json").read_text())["episodes_done"] == 30
 
 
-def test_resumed_run_with_two_subprocess_envs_is_the_uninterrupted_run(tmp_path: Path) -> None:
-    straight, resumed = _train_both_ways(tmp_path, "cai-prio", "OneDSlide-v0", 30, 20, "n_envs=2")
+def test_resumed_sac_run_with_two_subprocess_envs_is_the_uninterrupted_run(tmp_path: Path) -> None:
+    """SAC samples its actions from torch's generator; two sub-envs run in subprocesses (SubprocVecEnv)."""
+    straight, resumed = _train_both_ways(tmp_path, "cai-prio", "OneDSlide-v0", 30, 20, "n_envs=2", "algo=sac")
     _assert_same_run(straight, resumed, cai=True)
 
 
