@@ -525,14 +525,18 @@ def _continue_episode_start(agent: OffPolicyAlgorithm, env: VecEnv, random_state
     vec_normalize = agent.get_vec_normalize_env()
     saved_obs = agent._last_original_obs if vec_normalize is not None else agent._last_obs
     if records is not None and saved_obs is not None:
-        obs = replay_vec_env_reset(env, records)
-        if observations_equal(obs, saved_obs):
+        try:
+            obs = replay_vec_env_reset(env, records)
+        except ValueError as error:  # records that do not fit the env (e.g. a sub-env that was never reset)
+            obs, problem = None, str(error)
+        else:
+            problem = "its reset does not depend on np_random alone, or a sub-env was in the middle of an episode"
+        if obs is not None and observations_equal(obs, saved_obs):
             if vec_normalize is not None and isinstance(obs, (np.ndarray, dict)):
                 vec_normalize.old_obs = obs
             return
         warnings.warn(
-            "The env's recorded reset could not be replayed exactly (its reset does not depend on np_random alone, "
-            "or a sub-env was in the middle of an episode): the resumed run starts a new episode",
+            f"The env's recorded reset could not be replayed exactly ({problem}): the resumed run starts a new episode",
             stacklevel=3,
         )
     agent._last_obs = None  # SB3 then resets the env when learn() starts

@@ -270,3 +270,13 @@ def test_run_stopped_at_success_and_resumed_is_the_uninterrupted_run(tmp_path: P
         training.resume(stopped, progress_bar=False, verbose=0)
     assert not [w for w in caught if "truncated" in str(w.message) or "replayed" in str(w.message)]
     _assert_same_run(straight, stopped, cai=True)
+
+
+def test_records_that_do_not_fit_the_env_start_a_new_episode_with_a_warning() -> None:
+    venv = VecNormalize(DummyVecEnv([lambda: ResetRecorder(gym.make("OneDSlide-v0"))]), norm_reward=False)
+    venv.seed(0)
+    venv.reset()
+    agent = _AgentStub(venv, venv.get_original_obs())
+    with pytest.warns(UserWarning, match="one reset record per sub-env"):
+        training._continue_episode_start(agent, venv, {"train_env_resets": [None]})  # type: ignore[arg-type]
+    assert agent._last_obs is None
