@@ -153,6 +153,8 @@ class EpisodeEvalCallback(BaseCallback):
         self.stop_at_success = stop_at_success
         self.stop_consecutive = stop_consecutive
         self.stopped = False
+        #: True from the stopping evaluation until the step at which this callback ends ``learn()``.
+        self.stop_pending = False
         self.eval_env = eval_env
         self.eval_every = eval_every
         self.n_eval_episodes = n_eval_episodes
@@ -163,15 +165,19 @@ class EpisodeEvalCallback(BaseCallback):
         # Wall time continues across a resume: it counts from the original start.
         self._start_time = time.time() - (self.results[-1]["wall_time_s"] if self.results else 0.0)
 
+    def _on_training_start(self) -> None:
+        self.stop_pending = False  # a stop at the very end of the previous learn() does not carry over
+
     def _on_step(self) -> bool:
-        if self.stopped:
+        if self.stop_pending:
+            self.stop_pending = False
             return False  # the step after the stopping evaluation: its episode is stored and trained on by now
         self.episodes_done += int(np.sum(self.locals["dones"]))
         if self.episodes_done >= self._next_eval and self.n_eval_episodes > 0:
             self._next_eval = (self.episodes_done // self.eval_every + 1) * self.eval_every
             self.evaluate()
             if self.success_reached():
-                self.stopped = True
+                self.stopped = self.stop_pending = True
                 if self.verbose:
                     print(
                         f"stopping at episode {self.episodes_done}: {self.stop_consecutive} evaluation(s) in a row "

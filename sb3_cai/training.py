@@ -308,8 +308,11 @@ class RunCheckpointCallback(BaseCallback):
             self._due = True  # written at the next rollout start, once the step is stored and trained on
         return True
 
+    def _on_training_start(self) -> None:
+        self._final_written = False
+
     def _on_rollout_start(self) -> None:
-        stopping = self.evaluation is not None and self.evaluation.stopped
+        stopping = self.evaluation is not None and self.evaluation.stop_pending
         if self._due or stopping:
             self.save()
             # A stopped run takes one more step (not stored) before learn() returns: this checkpoint is its last.
