@@ -155,6 +155,7 @@ def test_generator_state_round_trip_and_wrong_kind() -> None:
 @pytest.mark.parametrize("env_id", ["OneDSlide-v0", "FetchPickAndPlace-v4"])
 def test_reset_recorder_replays_the_last_reset(env_id: str) -> None:
     """A fresh env replays the recorded reset: the same observation, and the same draws afterwards."""
+    training.ensure_env_registered(env_id)  # gymnasium-robotics registers its envs only when imported
     recorded = ResetRecorder(gym.make(env_id))
     recorded.reset(seed=5)
     for _ in range(3):
