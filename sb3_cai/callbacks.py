@@ -30,7 +30,7 @@ from sb3_cai.influence import buffer_data
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer
-from sb3_cai.random_state import generator_state, set_generator_state
+from sb3_cai.random_state import generator_state, own_generator, set_generator_state
 from sb3_cai.replay_diagnostics import replay_diagnostics
 from sb3_cai.schedule import CAITrainingSchedule
 
@@ -273,8 +273,8 @@ class CAIModelTrainingCallback(BaseCallback):
         """The callback's own generator and those of its scorer and trainer (where they have one)."""
         generators = {"callback": self._rng}
         for name, owner in (("scorer", self.scorer), ("trainer", self.trainer)):
-            rng = getattr(owner, "rng", None)
-            if isinstance(rng, np.random.Generator):
+            rng = own_generator(owner)
+            if rng is not None:
                 generators[name] = rng
         return generators
 
@@ -496,11 +496,11 @@ class CAIModelTrainingCallback(BaseCallback):
 
         assert self.scorer is not None
         # A diagnostic must not change what training draws: the scorer's generator is put back afterwards.
-        rng = getattr(self.scorer, "rng", None)
-        saved = generator_state(rng) if isinstance(rng, np.random.Generator) else None
+        rng = own_generator(self.scorer)
+        saved = generator_state(rng) if rng is not None else None
         scores = np.asarray(self.scorer(np.stack(self._labelled_obs)), dtype=np.float64)
-        if saved is not None:
-            set_generator_state(rng, saved)  # type: ignore[arg-type]
+        if rng is not None and saved is not None:
+            set_generator_state(rng, saved)
         return {
             "roc_auc": float(roc_auc_score(labels, scores)),
             "average_precision": float(average_precision_score(labels, scores)),

@@ -28,6 +28,16 @@ SEED_KEY = "seed"
 STATE_KEY = "bit_generator_state"
 
 
+def own_generator(owner: object) -> np.random.Generator | None:
+    """The NumPy generator an object keeps as its ``rng`` attribute (sb3-cai's scorer, trainer and exploration
+    callback do), or ``None`` when it has none (``owner`` may be ``None``).
+
+    :param owner: The object.
+    """
+    rng = getattr(owner, "rng", None)
+    return rng if isinstance(rng, np.random.Generator) else None
+
+
 def generator_state(rng: np.random.Generator) -> dict[str, Any]:
     """A copy of a NumPy generator's bit-generator state (a JSON-compatible dict).
 

@@ -50,6 +50,7 @@ from sb3_cai.random_state import (
     capture_global_random_state,
     generator_state,
     observations_equal,
+    own_generator,
     replay_vec_env_reset,
     restore_global_random_state,
     restore_vec_env_random_states,
@@ -333,8 +334,8 @@ class RunCheckpointCallback(BaseCallback):
             "train_env_resets": vec_env_reset_records(env),
             "eval_env": vec_env_random_states(self.evaluation.eval_env) if self.evaluation is not None else None,
         }
-        rng = getattr(self.exploration, "rng", None)
-        state["exploration"] = generator_state(rng) if isinstance(rng, np.random.Generator) else None
+        rng = own_generator(self.exploration)
+        state["exploration"] = generator_state(rng) if rng is not None else None
         return state
 
     def save(self) -> None:
@@ -596,8 +597,8 @@ def _learn(
     if random_state is not None:  # last: loading the agent reseeded the global generators from the run's seed
         restore_global_random_state(random_state["global"])
         set_generator_state(agent.action_space.np_random, random_state["action_space"])
-        exploration_rng = getattr(exploration_callback, "rng", None)
-        if random_state.get("exploration") is not None and isinstance(exploration_rng, np.random.Generator):
+        exploration_rng = own_generator(exploration_callback)
+        if random_state.get("exploration") is not None and exploration_rng is not None:
             set_generator_state(exploration_rng, random_state["exploration"])
     try:
         agent.learn(
