@@ -3,7 +3,9 @@
 Each run is an ordinary ``sb3-cai train`` run (the paper's evaluation protocol: deterministic test episodes every
 ``eval.every_episodes`` training episodes, success of the final step) in ``OUT/runs/<ENV>_<PRESET>_s<SEED>``. A run
 that already has a checkpoint is resumed, so the whole study continues across sittings: start the same command
-again. When all runs have stopped (finished or interrupted), the script collects every ``results.csv`` into
+again. When all runs have stopped (finished or interrupted), the script collects the ``results.csv`` of every run
+of the env under ``OUT/runs`` — the arms and seeds of this command first, then any others a study run in pieces left
+there — into
 ``OUT/<ENV>_success.csv`` (columns preset, seed, episode, success), plots mean ± std curves to ``OUT/<ENV>_success.png``
 and writes ``OUT/<ENV>_summary.json`` / ``.md``: episodes to reach 50 % and 80 % success per seed and preset (or the
 success at the budget), the CAI/HER ratio, and the wall-clock split (model training and rescoring seconds from the
@@ -30,6 +32,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -66,6 +69,40 @@ def run_name(env_id: str, preset: str, seed: int) -> str:
     :param seed: Seed.
     """
     return f"{env_id.split(':', 1)[-1]}_{preset}_s{seed}"
+
+
+def found_runs(env_id: str, runs_dir: Path) -> dict[str, list[int]]:
+    """The run directories of one env already in ``runs_dir``: arm name -> sorted seeds.
+
+    A study is often run in pieces (one arm or seed per sitting); its summary covers every run found, not only the
+    arms and seeds of the last command.
+
+    :param env_id: Gymnasium id.
+    :param runs_dir: Parent folder of the run directories.
+    """
+    pattern = re.compile(rf"{re.escape(env_id.split(':', 1)[-1])}_(?P<arm>.+)_s(?P<seed>\d+)")
+    found: dict[str, set[int]] = {}
+    if runs_dir.is_dir():
+        for path in runs_dir.iterdir():
+            match = pattern.fullmatch(path.name)
+            if match and path.is_dir():
+                found.setdefault(match["arm"], set()).add(int(match["seed"]))
+    return {arm: sorted(seeds) for arm, seeds in sorted(found.items())}
+
+
+def study_arms_and_seeds(env_id: str, names: list[str], seeds: list[int], runs_dir: Path) -> tuple[list[str], list[int]]:
+    """The arms and seeds a summary covers: the requested ones (the first arm stays the baseline of the ratios), then
+    every other arm and seed found in ``runs_dir`` (see :func:`found_runs`).
+
+    :param env_id: Gymnasium id.
+    :param names: Requested arm names, baseline first.
+    :param seeds: Requested seeds.
+    :param runs_dir: Parent folder of the run directories.
+    """
+    found = found_runs(env_id, runs_dir)
+    arms = list(names) + [arm for arm in found if arm not in names]
+    all_seeds = sorted(set(seeds).union(*found.values()))
+    return arms, all_seeds
 
 
 def parse_arm(values: list[str]) -> tuple[str, str, list[str]]:
@@ -433,7 +470,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(jobs)} runs, exit codes {codes}, {time.time() - start:.0f} s")
         if any(codes):
             print(f"some runs failed: see the logs in {runs_dir}", file=sys.stderr)
-    summary = summarize(args.env, names, args.seeds, runs_dir, out)
+    summary_arms, summary_seeds = study_arms_and_seeds(args.env, names, args.seeds, runs_dir)
+    if summary_arms != names or summary_seeds != sorted(args.seeds):
+        print(f"the summary covers every run found in {runs_dir}: arms {summary_arms}, seeds {summary_seeds}")
+    summary = summarize(args.env, summary_arms, summary_seeds, runs_dir, out)
     print(summary_markdown(summary))
     return 0
 

@@ -43,6 +43,17 @@ def test_sample_efficiency_smoke(tmp_path: Path) -> None:
     assert again.returncode == 0, again.stdout + again.stderr
     with (out / "runs" / "OneDSlide-v0_her_s0" / "results.csv").open() as handle:
         assert len(list(csv.DictReader(handle))) == 3
+    # A summary of one arm still covers the whole study found in OUT/runs (the named arm first, the baseline).
+    (out / "runs" / "OneDSlide-v0_her_s7.log").write_text("not a run directory\n")
+    (out / "runs" / "FetchPush-v4_her_s0").mkdir()  # another env's run
+    partial = [sys.executable, str(SCRIPT), "--env", "OneDSlide-v0", "--presets", "cai-prio", "--seeds", "0"]
+    again = subprocess.run([*partial, "--out", str(out), "--summarize-only"], capture_output=True, text=True, check=False)
+    assert again.returncode == 0, again.stdout + again.stderr
+    summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
+    assert list(summary["presets"]) == ["cai-prio", "her", "prio-a0.5"]
+    assert all(list(entry["seeds"]) == ["0"] for entry in summary["presets"].values())
+    with (out / "OneDSlide-v0_success.csv").open() as handle:
+        assert len(list(csv.DictReader(handle))) == 9
 
 
 def test_a_run_in_progress_is_not_restarted_by_a_second_runner(tmp_path: Path) -> None:
@@ -130,3 +141,14 @@ def test_arms_alone_are_a_study_and_nothing_is_an_error(tmp_path: Path) -> None:
     assert list(summary["presets"]) == ["prio-a0.5"] and summary["presets"]["prio-a0.5"]["seeds"] == {}
     with pytest.raises(SystemExit, match="nothing to run"):
         bench.main(["--presets", *common])
+
+
+def test_found_runs_parses_run_directories_of_one_env(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    for name in ("OneDSlide-v0_cai-prio-a0.5_s12", "OneDSlide-v0_her_s0", "OneDSlide-v0_her_s2", "OneDSlide-v01_her_s3"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "OneDSlide-v0_her_s1.log").write_text("")
+    (tmp_path / "OneDSlide-v0_her_s4.lock").write_text("")
+    assert bench.found_runs("cai_envs:OneDSlide-v0", tmp_path) == {"cai-prio-a0.5": [12], "her": [0, 2]}
+    assert bench.study_arms_and_seeds("OneDSlide-v0", ["x"], [5], tmp_path) == (["x", "cai-prio-a0.5", "her"], [0, 2, 5, 12])
+    assert bench.found_runs("OneDSlide-v0", tmp_path / "missing") == {}
