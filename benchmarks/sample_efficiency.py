@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from sb3_cai.evaluation import read_results
+from sb3_cai.presets import env_short_id
 from sb3_cai.training import STOPPED_KEY
 
 SMOKE_OVERRIDES = [
@@ -68,7 +69,7 @@ def run_name(env_id: str, preset: str, seed: int) -> str:
     :param preset: Preset name.
     :param seed: Seed.
     """
-    return f"{env_id.split(':', 1)[-1]}_{preset}_s{seed}"
+    return f"{env_short_id(env_id)}_{preset}_s{seed}"
 
 
 def found_runs(env_id: str, runs_dir: Path) -> dict[str, list[int]]:
@@ -80,7 +81,7 @@ def found_runs(env_id: str, runs_dir: Path) -> dict[str, list[int]]:
     :param env_id: Gymnasium id.
     :param runs_dir: Parent folder of the run directories.
     """
-    pattern = re.compile(rf"{re.escape(env_id.split(':', 1)[-1])}_(?P<arm>.+)_s(?P<seed>\d+)")
+    pattern = re.compile(rf"{re.escape(env_short_id(env_id))}_(?P<arm>.+)_s(?P<seed>\d+)")
     found: dict[str, set[int]] = {}
     if runs_dir.is_dir():
         for path in runs_dir.iterdir():
@@ -299,7 +300,7 @@ def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path,
     :param runs_dir: Parent folder of the run directories.
     :param out: Output folder.
     """
-    env_name = env_id.split(":", 1)[-1]
+    env_name = env_short_id(env_id)
     curves: dict[str, dict[int, list[dict[str, float]]]] = {}
     with (out / f"{env_name}_success.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)

@@ -39,6 +39,7 @@ from sb3_cai.evaluation import EpisodeEvalCallback, drop_results_after
 from sb3_cai.presets import (
     BASE_CONFIG,
     bonus_wrapper_kwargs,
+    env_short_id,
     exploration_callback_kwargs,
     q_target_clip_bounds,
     training_callback_kwargs,
@@ -398,8 +399,7 @@ def default_run_name(config: Config) -> str:
 
     :param config: The run configuration.
     """
-    env = config["env"].split(":", 1)[-1]
-    return f"{env}_{config['preset']}_s{config['seed']}"
+    return f"{env_short_id(config['env'])}_{config['preset']}_s{config['seed']}"
 
 
 def train(config: Config, log_dir: str | Path = "runs", run_name: str | None = None, verbose: int = 1) -> Path:
