@@ -11,7 +11,13 @@ checkpointed agents of ``--policy-runs`` with Gaussian action noise, and uniform
 * per episode (what rank prioritization sees): the Spearman correlation of the episode score (sum of its step scores)
   with the number of influence steps and with the number of moved-object steps, the ROC-AUC of the episode score for
   "the achieved goal rose by ``--rise-threshold``" (Fetch: the object was lifted), and the share of such episodes
-  among the 10 % highest-scoring episodes against their share among all.
+  among the 10 % highest-scoring episodes against their share among all;
+* where the object moves without the agent's influence (FetchRotTable: the turning table carries it), a second
+  table: the step figures on the moved steps only (influence against movement by the other cause) and how the
+  episode score ranks episodes by their number of moved-without-influence steps;
+* what the paper's rank prioritization (p ∝ 1/rank of the episode score, α = 1) would replay of these episodes: the
+  share of replayed steps with influence and with movement by another cause, against uniform replay's (the plain
+  shares). The pool is the evaluated episodes, not the run's buffer, so the concentration differs from the run's.
 
 ::
 
@@ -40,6 +46,7 @@ import influence_data as idata
 
 from sb3_cai import CAIModel, CAIScorer
 from sb3_cai.config import load_yaml
+from sb3_cai.priorities import episode_priorities
 from sb3_cai.training import CONFIG_FILE, STATE_FILE, agent_class, ensure_env_registered, make_vec_env
 
 #: Object displacement per step (achieved-goal units) above which the object counts as moved.
@@ -124,7 +131,9 @@ def evaluate(
     def spearman(values: np.ndarray) -> float:
         return float(spearmanr(episode_scores, values).statistic) if np.ptp(values) > 0 else float("nan")
 
-    flat_labels, flat_scores = labels.ravel(), scores.ravel()
+    flat_labels, flat_scores, flat_moved = labels.ravel(), scores.ravel(), moved.ravel()
+    other_cause = moved & ~labels
+    mass = episode_priorities(episode_scores, "rank", 1.0)
     return {
         "n_episodes": float(n_episodes),
         "n_steps": float(labels.size),
@@ -145,6 +154,20 @@ def evaluate(
         # Influence without movement: the agent could have changed the object, and the object stayed where it was.
         "top_decile_unmoved_influence_steps": float((labels & ~moved)[top].sum(axis=1).mean()),
         "mean_unmoved_influence_steps": float((labels & ~moved).sum(axis=1).mean()),
+        # Movement without influence: something other than the agent moved the object (FetchRotTable: the table).
+        "moved_share": float(moved.mean()),
+        "moved_uninfluenced_share": float(other_cause.mean()),
+        "moved_step_roc_auc": _auc(flat_labels[flat_moved], flat_scores[flat_moved]),
+        "moved_step_average_precision": float(average_precision_score(flat_labels[flat_moved], flat_scores[flat_moved]))
+        if flat_labels[flat_moved].any()
+        else float("nan"),
+        "episode_spearman_moved_uninfluenced_steps": spearman(other_cause.sum(axis=1)),
+        "top_decile_moved_uninfluenced_steps": float(other_cause[top].sum(axis=1).mean()),
+        "mean_moved_uninfluenced_steps": float(other_cause.sum(axis=1).mean()),
+        # The paper's rank prioritization (p ∝ 1/rank of the episode score) applied to these episodes: the share of
+        # the replayed steps with influence and with movement by another cause (uniform replay: the plain shares).
+        "rank_replay_influence_share": float(mass @ labels.mean(axis=1)),
+        "rank_replay_moved_uninfluenced_share": float(mass @ other_cause.mean(axis=1)),
     }
 
 
@@ -164,6 +187,30 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
             f"{f['episode_spearman_moved_steps']:.2f} | {f['risen_episode_share']:.3f} / {f['episode_roc_auc_risen']:.3f} / "
             f"{f['top_decile_risen_share']:.3f} | {f['mean_influence_steps']:.1f} / {f['top_decile_influence_steps']:.1f} | "
             f"{f['mean_unmoved_influence_steps']:.1f} / {f['top_decile_unmoved_influence_steps']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def format_motion_table(results: dict[str, dict[str, float]]) -> str:
+    """
+    :return: A Markdown table of what the object's movement says, one row per evaluated model: the scores on the
+        steps in which the object moved (influence against movement by another cause, e.g. FetchRotTable's table)
+        and how the episode ranking treats episodes by their number of moved-without-influence steps.
+    """
+    lines = [
+        "| model of run | moved steps / of them without influence (share of all steps) | step ROC-AUC / AP on the "
+        "moved steps | episode score vs moved-without-influence steps (Spearman) | moved-without-influence steps per "
+        "episode: all / top 10 % | replayed steps with influence / moved without it: uniform / rank (p ∝ 1/rank) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, f in results.items():
+        lines.append(
+            f"| {name} ({f['checkpoint_episodes']:.0f} episodes) | {f['moved_share']:.3f} / "
+            f"{f['moved_uninfluenced_share']:.3f} | {f['moved_step_roc_auc']:.3f} / {f['moved_step_average_precision']:.3f} | "
+            f"{f['episode_spearman_moved_uninfluenced_steps']:.2f} | {f['mean_moved_uninfluenced_steps']:.1f} / "
+            f"{f['top_decile_moved_uninfluenced_steps']:.1f} | {f['influence_share']:.3f} / "
+            f"{f['moved_uninfluenced_share']:.3f} · {f['rank_replay_influence_share']:.3f} / "
+            f"{f['rank_replay_moved_uninfluenced_share']:.3f} |"
         )
     return "\n".join(lines)
 
@@ -259,6 +306,8 @@ def main() -> None:
                      args.noise, args.rise_threshold, args.seed)  # fmt: skip
     print(json.dumps(output["setup"]))
     print(format_table(output["models"]))
+    print()
+    print(format_motion_table(output["models"]))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(output, indent=1))

@@ -67,6 +67,27 @@ def test_figures_against_brute_force() -> None:
     unmoved_influence = labels & ~moved
     assert figures["mean_unmoved_influence_steps"] == pytest.approx(unmoved_influence.sum(1).mean())
     assert figures["top_decile_unmoved_influence_steps"] == pytest.approx(unmoved_influence[top].sum(1).mean())
+    other_cause = moved & ~labels  # moved although the agent could not have moved it
+    assert 0 < other_cause.sum() < moved.sum()
+    assert figures["moved_share"] == pytest.approx(moved.mean())
+    assert figures["moved_uninfluenced_share"] == pytest.approx(other_cause.mean())
+    assert figures["moved_step_roc_auc"] == pytest.approx(roc_auc_score(labels[moved], scores[moved]))
+    assert figures["moved_step_average_precision"] == pytest.approx(average_precision_score(labels[moved], scores[moved]))
+    assert figures["episode_spearman_moved_uninfluenced_steps"] == pytest.approx(
+        stats.spearmanr(episode, other_cause.sum(1)).statistic
+    )
+    assert figures["mean_moved_uninfluenced_steps"] == pytest.approx(other_cause.sum(1).mean())
+    assert figures["top_decile_moved_uninfluenced_steps"] == pytest.approx(other_cause[top].sum(1).mean())
+    mass = 1.0 / stats.rankdata(-episode)  # p ∝ 1/rank (no ties among continuous scores)
+    mass /= mass.sum()
+    assert figures["rank_replay_influence_share"] == pytest.approx((mass[:, None] * labels).sum() / labels.shape[1])
+    assert figures["rank_replay_moved_uninfluenced_share"] == pytest.approx(
+        (mass[:, None] * other_cause).sum() / labels.shape[1]
+    )
+    # The ranking favours the episodes with influence: their replay share exceeds the uniform one.
+    assert figures["rank_replay_influence_share"] > labels.mean() + 0.05
+    # Movement here is independent of the gain, so the scores separate influence within the moved steps as well.
+    assert figures["moved_step_roc_auc"] > 0.9
 
 
 def test_run_rejects_missing_policies_and_mixed_envs(tmp_path: Path) -> None:
@@ -90,4 +111,6 @@ def test_smoke_trains_a_run_and_writes_json(tmp_path: Path, monkeypatch: pytest.
     assert figures["n_episodes"] == 8 and figures["n_steps"] == 8 * 30  # 1D-Slide: 30 steps per episode
     assert 0 <= figures["step_roc_auc"] <= 1 and 0 < figures["influence_share"] < 1
     assert figures["checkpoint_episodes"] == 20
-    assert "| OneDSlide-v0_cai-prio_s0 (20 episodes) |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert printed.count("| OneDSlide-v0_cai-prio_s0 (20 episodes) |") == 2  # the influence and the motion table
+    assert 0 <= figures["moved_uninfluenced_share"] <= figures["moved_share"] <= 1
