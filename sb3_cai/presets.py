@@ -126,17 +126,18 @@ BASE_CONFIG: Config = {
 #: Cheaper model rounds than the paper's schedule (docs/performance.md): held-out NLL checked every 500 minibatches,
 #: the first check before the round, early stopping (patience 2) that keeps the best check's weights, so a round that
 #: improves nothing leaves the model unchanged and skips the rescore; newest-1,000-episode rescoring between full
-#: rescores; bfloat16 autocast and fused Adam for the model's minibatches. On FetchPush (3 seeds) it reached 50 %
-#: success in about as many episodes as ``cai-prio`` with plain early stopping, at about 1.1x HER's wall clock per
-#: episode (docs/results_sample_efficiency.md). Merge it into any CAI preset's ``cai`` section to make that preset
-#: cheap.
+#: rescores; fused Adam, and bfloat16 autocast where the CPU or GPU computes bfloat16 natively (``"auto"``: float32
+#: elsewhere, where autocast would emulate it and be slower) for the model's minibatches. On FetchPush (3 seeds) it
+#: reached 50 % success in about as many episodes as ``cai-prio`` with plain early stopping, at about 1.1x HER's wall
+#: clock per episode (docs/results_sample_efficiency.md). Merge it into any CAI preset's ``cai`` section to make that
+#: preset cheap.
 FAST_MODEL_TRAINING: Config = {
     "early_stopping": True,
     "validation_every": 500,
     "validate_first": True,
     "restore_best": True,
     "rescore_newest_only": 1_000,
-    "model_precision": "bfloat16",
+    "model_precision": "auto",
     "model_fused_adam": True,
 }
 

@@ -156,8 +156,9 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
 
 
 def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_runs() -> None:
-    """``cai-prio-fast`` is exactly the ``--arm cai-prio-fast cai-prio ...`` of the FetchPush runs in the results page
-    (their saved config), and the model-training callback it builds gets those settings."""
+    """``cai-prio-fast`` is the ``--arm cai-prio-fast cai-prio ...`` of the FetchPush runs in the results page (their
+    saved config), except that it asks for bfloat16 model training only where the hardware has it (``"auto"``; the
+    runs' Xeon has AVX-512 BF16 and named bfloat16), and the model-training callback it builds gets those settings."""
     fast = make_config("cai-prio-fast", "FetchPush-v4")
     arm = make_config(
         "cai-prio",
@@ -169,7 +170,7 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
                 "validate_first": True,
                 "restore_best": True,
                 "rescore_newest_only": 1000,
-                "model_precision": "bfloat16",
+                "model_precision": "auto",
                 "model_fused_adam": True,
             }
         },
@@ -178,7 +179,7 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
     assert {**fast, "preset": "cai-prio"} == arm
     run_dir = REPO / "results" / "sample_efficiency_paper_ddpg" / "runs" / "FetchPush-v4_cai-prio-fast_s0"
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    assert saved["cai"] == fast["cai"]
+    assert saved["cai"] == {**fast["cai"], "model_precision": "bfloat16"}
     kwargs = training_callback_kwargs(fast)
     assert (kwargs["early_stopping"], kwargs["validation_every"], kwargs["validate_first"], kwargs["restore_best"]) == (
         True,
@@ -187,7 +188,7 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
         True,
     )
     assert kwargs["rescore_newest_only"] == 1000
-    assert kwargs["trainer_kwargs"] == {"precision": "bfloat16", "fused": True}
+    assert kwargs["trainer_kwargs"] == {"precision": "auto", "fused": True}
     # The paper's own preset keeps the paper's procedure.
     paper = training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))
     assert (paper["early_stopping"], paper["restore_best"], paper["rescore_newest_only"]) == (False, False, None)

@@ -12,6 +12,7 @@ from stable_baselines3.common.envs import BitFlippingEnv
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_cai
+import sb3_cai.influence.trainer as trainer_module
 from sb3_cai.influence import (
     CAIModel,
     CAIModelTrainer,
@@ -183,6 +184,27 @@ def test_bad_precision_raises() -> None:
         CAIModelTrainer(small_model(), precision="float16")
     with pytest.raises(ValueError, match="float32 model"):
         CAIModelTrainer(small_model().double(), precision="bfloat16")
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_precision_takes_bfloat16_only_where_it_is_native(monkeypatch: pytest.MonkeyPatch, native: bool) -> None:
+    """ "auto" follows the CPU's bfloat16 capability (AVX-512 BF16 or AMX): emulated bfloat16 is slower than float32."""
+    monkeypatch.setattr(th.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(th.cpu, "_is_amx_tile_supported", lambda: False)
+    assert trainer_module.has_native_bfloat16("cpu") is native
+    expected = "bfloat16" if native else "float32"
+    assert trainer_module.resolve_precision("auto", "cpu") == expected
+    assert CAIModelTrainer(small_model(), precision="auto").precision == expected
+    # Explicit choices are kept; a float64 model never goes to autocast, "auto" or not.
+    assert CAIModelTrainer(small_model(), precision="bfloat16").precision == "bfloat16"
+    assert CAIModelTrainer(small_model(), precision="float32").precision == "float32"
+    assert CAIModelTrainer(small_model().double(), precision="auto").precision == "float32"
+    assert trainer_module.has_native_bfloat16("meta") is False
+
+
+def test_native_bfloat16_matches_torchs_cpu_checks() -> None:
+    expected = th.cpu._is_avx512_bf16_supported() or th.cpu._is_amx_tile_supported()
+    assert trainer_module.has_native_bfloat16(th.device("cpu")) is bool(expected)
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")

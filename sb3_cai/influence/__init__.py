@@ -8,7 +8,7 @@ from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_tra
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, cai_from_gaussians, gaussian_entropy, kl_to_mixture
 from sb3_cai.influence.model import CAIModel, gaussian_nll
 from sb3_cai.influence.scorer import CAIScorer
-from sb3_cai.influence.trainer import PRECISIONS, CAIModelTrainer, supports_fused_adam
+from sb3_cai.influence.trainer import PRECISIONS, CAIModelTrainer, has_native_bfloat16, resolve_precision, supports_fused_adam
 
 __all__ = [
     "KL_APPROXIMATIONS",
@@ -20,8 +20,10 @@ __all__ = [
     "gather_transitions",
     "gaussian_entropy",
     "gaussian_nll",
+    "has_native_bfloat16",
     "kl_to_mixture",
     "newest_episode_transition_indices",
+    "resolve_precision",
     "supports_fused_adam",
     "valid_transition_indices",
 ]

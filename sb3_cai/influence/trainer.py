@@ -16,9 +16,44 @@ _EVAL_BATCH = 16_384
 
 IndexSampler = Callable[[int], np.ndarray]
 
-#: Arithmetic of the training forward pass: ``"float32"`` (the paper), or ``"bfloat16"`` (autocast: matrix products in
-#: bfloat16 with float32 weights, optimizer state and loss).
-PRECISIONS = ("float32", "bfloat16")
+#: Arithmetic of the training forward pass: ``"float32"`` (the paper), ``"bfloat16"`` (autocast: matrix products in
+#: bfloat16 with float32 weights, optimizer state and loss), or ``"auto"`` (bfloat16 where the device computes it
+#: natively, float32 elsewhere: :func:`resolve_precision`).
+PRECISIONS = ("float32", "bfloat16", "auto")
+
+
+def has_native_bfloat16(device: th.device | str) -> bool:
+    """
+    Whether ``device`` runs bfloat16 matrix products in hardware. Where it does not, autocast still works but emulates
+    them and is several times *slower* than float32 (an AMD EPYC without AVX-512: 12x slower for a 4 x 256 minibatch of
+    500, see docs/performance.md).
+
+    :param device: CPU: AVX-512 BF16 or AMX (torch's CPU capability checks); CUDA: ``torch.cuda.is_bf16_supported``
+        without emulation; any other device: ``False``.
+    """
+    device = th.device(device)
+    if device.type == "cuda":
+        return bool(th.cuda.is_available() and th.cuda.is_bf16_supported(including_emulation=False))
+    if device.type == "cpu":
+        checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+        return any(bool(getattr(th.cpu, name, lambda: False)()) for name in checks)
+    return False
+
+
+def resolve_precision(precision: str, device: th.device | str) -> str:
+    """
+    The arithmetic a trainer will use: ``precision`` itself, or for ``"auto"`` ``"bfloat16"`` where
+    :func:`has_native_bfloat16` and ``"float32"`` elsewhere.
+
+    :param precision: One of :data:`PRECISIONS`.
+    :param device: Device of the model's parameters.
+    :return: ``"float32"`` or ``"bfloat16"``.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        return "bfloat16" if has_native_bfloat16(device) else "float32"
+    return precision
 
 
 def supports_fused_adam(device: th.device) -> bool:
@@ -61,8 +96,10 @@ class CAIModelTrainer:
         ``cai_model/nll``, ``cai_model/mse`` and ``cai_model/n_updates``.
     :param precision: ``"float32"`` (default, the paper) or ``"bfloat16"``: the training forward and backward pass run
         under ``torch.autocast`` with bfloat16 matrix products (on CPUs with AMX or AVX-512 BF16, and on recent GPUs,
-        much faster) while weights, Adam state, the Gaussian NLL and :meth:`evaluate` stay float32. Scoring is not
-        affected (the scorer always runs the float32 weights). Needs a float32 model.
+        much faster; elsewhere emulated and much *slower*) while weights, Adam state, the Gaussian NLL and
+        :meth:`evaluate` stay float32. Scoring is not affected (the scorer always runs the float32 weights). Needs a
+        float32 model. ``"auto"`` picks bfloat16 where the device has it natively (:func:`resolve_precision`);
+        :attr:`precision` holds the choice.
     :param fused: Use Adam's fused implementation: the same update in one kernel per step instead of several per
         parameter (on CPU about 10 % of a 4 × 256 minibatch of 500), equal to the default implementation up to float32
         rounding, not bit for bit. Off by default so that earlier runs repeat exactly; ``None`` picks it where
@@ -81,8 +118,7 @@ class CAIModelTrainer:
         precision: str = "float32",
         fused: bool | None = False,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        resolve_precision(precision, "cpu")  # validates the name before anything is built
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
             raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
         if lr <= 0:
@@ -97,7 +133,8 @@ class CAIModelTrainer:
         self.dtype = params[0].dtype
         if precision == "bfloat16" and self.dtype != th.float32:
             raise ValueError(f"precision='bfloat16' trains a float32 model under autocast, but the model is {self.dtype}")
-        self.precision = precision
+        # "auto" keeps a float64 model in float64: bfloat16 autocast is for float32 models only.
+        self.precision = resolve_precision(precision, self.device) if self.dtype == th.float32 else "float32"
         self.fused = supports_fused_adam(self.device) if fused is None else bool(fused)
         self.batch_size = int(batch_size)
         self.optimizer = th.optim.Adam(params, lr=lr, betas=betas, fused=self.fused or None)
