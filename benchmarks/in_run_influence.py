@@ -17,7 +17,8 @@ checkpointed agents of ``--policy-runs`` with Gaussian action noise, and uniform
   episode score ranks episodes by their number of moved-without-influence steps;
 * what the paper's rank prioritization (p ∝ 1/rank of the episode score, α = 1) would replay of these episodes: the
   share of replayed steps with influence and with movement by another cause, against uniform replay's (the plain
-  shares). The pool is the evaluated episodes, not the run's buffer, so the concentration differs from the run's.
+  shares), and the same for a ranking by the episode's summed object displacement (a model-free motion signal). The
+  pool is the evaluated episodes, not the run's buffer, so the concentration differs from the run's.
 
 ::
 
@@ -134,6 +135,7 @@ def evaluate(
     flat_labels, flat_scores, flat_moved = labels.ravel(), scores.ravel(), moved.ravel()
     other_cause = moved & ~labels
     mass = episode_priorities(episode_scores, "rank", 1.0)
+    motion_mass = episode_priorities(np.linalg.norm(np.diff(goals, axis=1), axis=-1).sum(axis=1), "rank", 1.0)
     return {
         "n_episodes": float(n_episodes),
         "n_steps": float(labels.size),
@@ -168,6 +170,9 @@ def evaluate(
         # the replayed steps with influence and with movement by another cause (uniform replay: the plain shares).
         "rank_replay_influence_share": float(mass @ labels.mean(axis=1)),
         "rank_replay_moved_uninfluenced_share": float(mass @ other_cause.mean(axis=1)),
+        # The same ranking by a model-free motion signal, the episode's summed object displacement ‖Δ achieved goal‖.
+        "motion_rank_replay_influence_share": float(motion_mass @ labels.mean(axis=1)),
+        "motion_rank_replay_moved_uninfluenced_share": float(motion_mass @ other_cause.mean(axis=1)),
     }
 
 
@@ -200,7 +205,8 @@ def format_motion_table(results: dict[str, dict[str, float]]) -> str:
     lines = [
         "| model of run | moved steps / of them without influence (share of all steps) | step ROC-AUC / AP on the "
         "moved steps | episode score vs moved-without-influence steps (Spearman) | moved-without-influence steps per "
-        "episode: all / top 10 % | replayed steps with influence / moved without it: uniform / rank (p ∝ 1/rank) |",
+        "episode: all / top 10 % | replayed steps with influence / moved without it: uniform · rank by CAI · rank by "
+        "displacement |",
         "|---|---|---|---|---|---|",
     ]
     for name, f in results.items():
@@ -210,7 +216,8 @@ def format_motion_table(results: dict[str, dict[str, float]]) -> str:
             f"{f['episode_spearman_moved_uninfluenced_steps']:.2f} | {f['mean_moved_uninfluenced_steps']:.1f} / "
             f"{f['top_decile_moved_uninfluenced_steps']:.1f} | {f['influence_share']:.3f} / "
             f"{f['moved_uninfluenced_share']:.3f} · {f['rank_replay_influence_share']:.3f} / "
-            f"{f['rank_replay_moved_uninfluenced_share']:.3f} |"
+            f"{f['rank_replay_moved_uninfluenced_share']:.3f} · {f['motion_rank_replay_influence_share']:.3f} / "
+            f"{f['motion_rank_replay_moved_uninfluenced_share']:.3f} |"
         )
     return "\n".join(lines)
 

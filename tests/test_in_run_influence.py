@@ -84,6 +84,13 @@ def test_figures_against_brute_force() -> None:
     assert figures["rank_replay_moved_uninfluenced_share"] == pytest.approx(
         (mass[:, None] * other_cause).sum() / labels.shape[1]
     )
+    displacement = np.linalg.norm(np.diff(data["achieved_goal"], axis=1), axis=-1).sum(1)
+    motion_mass = 1.0 / stats.rankdata(-displacement, method="average")
+    motion_mass /= motion_mass.sum()
+    assert figures["motion_rank_replay_influence_share"] == pytest.approx((motion_mass @ labels).sum() / labels.shape[1])
+    assert figures["motion_rank_replay_moved_uninfluenced_share"] == pytest.approx(
+        (motion_mass @ other_cause).sum() / labels.shape[1]
+    )
     # The ranking favours the episodes with influence: their replay share exceeds the uniform one.
     assert figures["rank_replay_influence_share"] > labels.mean() + 0.05
     # Movement here is independent of the gain, so the scores separate influence within the moved steps as well.
