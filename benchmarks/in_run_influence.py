@@ -24,7 +24,7 @@ checkpointed agents of ``--policy-runs`` with Gaussian action noise, and uniform
 
     python benchmarks/in_run_influence.py --model-runs results/sample_efficiency_pickandplace/runs/*cai* \\
         --policy-runs results/sample_efficiency_pickandplace/runs/FetchPickAndPlace-v4_her_s0 --episodes 200 \\
-        --random-episodes 100 --json results/sample_efficiency_pickandplace/in_run_influence.json
+        --random-episodes 100 --json results/sample_efficiency_pickandplace/in_run_influence.json [--plot shares.png]
     python benchmarks/in_run_influence.py --smoke     # seconds: a tiny 1D-Slide run, trained on the spot
 """
 
@@ -222,6 +222,50 @@ def format_motion_table(results: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def plot_replay_shares(results: dict[str, dict[str, float]], path: Path, title: str) -> None:
+    """
+    Bars of the share of replayed steps with the agent's influence and with movement by another cause, under uniform
+    replay, the rank by the CAI episode score and the rank by summed displacement, one group per evaluated model.
+
+    :param results: The ``models`` part of :func:`run`'s output.
+    :param path: PNG to write.
+    :param title: Figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    orderings = (
+        ("uniform", "influence_share", "moved_uninfluenced_share"),
+        ("rank by CAI", "rank_replay_influence_share", "rank_replay_moved_uninfluenced_share"),
+        ("rank by displacement", "motion_rank_replay_influence_share", "motion_rank_replay_moved_uninfluenced_share"),
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=False)
+    width = 0.8 / len(orderings)
+    positions = np.arange(len(results))
+    names = [f"{name}\n({f['checkpoint_episodes']:.0f} episodes)" for name, f in results.items()]
+    for ax, column, label in (
+        (axes[0], 1, "replayed steps with the agent's influence"),
+        (axes[1], 2, "replayed steps moved without influence"),
+    ):
+        for i, ordering in enumerate(orderings):
+            values = [f[ordering[column]] for f in results.values()]
+            bars = ax.bar(positions + (i - 1) * width, values, width, label=ordering[0])
+            ax.bar_label(bars, fmt="%.2f", fontsize=7)
+        ax.set_xticks(positions, names, fontsize=7)
+        ax.set_ylabel("share")
+        ax.set_ylim(0, 1.15 * ax.get_ylim()[1])
+        ax.set_title(label, fontsize=9)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(orderings), fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def run(
     model_runs: list[Path],
     policy_runs: list[Path],
@@ -300,6 +344,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
+    parser.add_argument("--plot", type=Path, default=None, help="write a PNG of the replay shares here")
     parser.add_argument("--smoke", action="store_true", help="tiny 1D-Slide run, seconds")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
@@ -318,6 +363,8 @@ def main() -> None:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(output, indent=1))
+    if args.plot:
+        plot_replay_shares(output["models"], args.plot, f"{output['setup']['env']}: what each ordering would replay")
 
 
 if __name__ == "__main__":

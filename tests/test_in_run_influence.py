@@ -111,8 +111,10 @@ def test_run_rejects_missing_policies_and_mixed_envs(tmp_path: Path) -> None:
 
 def test_smoke_trains_a_run_and_writes_json(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
     out = tmp_path / "out.json"
-    monkeypatch.setattr(sys, "argv", ["in_run_influence.py", "--smoke", "--json", str(out)])
+    png = tmp_path / "shares.png"
+    monkeypatch.setattr(sys, "argv", ["in_run_influence.py", "--smoke", "--json", str(out), "--plot", str(png)])
     script.main()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     written = json.loads(out.read_text())
     (figures,) = written["models"].values()
     assert figures["n_episodes"] == 8 and figures["n_steps"] == 8 * 30  # 1D-Slide: 30 steps per episode
