@@ -25,6 +25,7 @@ checkpointed agents of ``--policy-runs`` with Gaussian action noise, and uniform
     python benchmarks/in_run_influence.py --model-runs results/sample_efficiency_pickandplace/runs/*cai* \\
         --policy-runs results/sample_efficiency_pickandplace/runs/FetchPickAndPlace-v4_her_s0 --episodes 200 \\
         --random-episodes 100 --json results/sample_efficiency_pickandplace/in_run_influence.json [--plot shares.png]
+    python benchmarks/in_run_influence.py --from-json a.json b.json --plot shares.png   # earlier outputs side by side
     python benchmarks/in_run_influence.py --smoke     # seconds: a tiny 1D-Slide run, trained on the spot
 """
 
@@ -222,6 +223,27 @@ def format_motion_table(results: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def merge_outputs(outputs: list[dict[str, Any]]) -> dict[str, Any]:
+    """
+    Join earlier outputs of :func:`run` (e.g. one run's checkpoints evaluated one at a time) into one, for a table or
+    plot side by side. A model name that occurs twice (the same run at two checkpoints) gets its episodes appended.
+
+    :param outputs: Parsed ``--json`` files, all of one env.
+    :return: ``{"setup": {"env": ..., "parts": [each setup]}, "models": {...}}``.
+    """
+    envs = {output["setup"]["env"] for output in outputs}
+    if len(envs) != 1:
+        raise ValueError(f"--from-json files must come from one env, got {sorted(envs)}")
+    models: dict[str, dict[str, float]] = {}
+    for output in outputs:
+        for name, figures in output["models"].items():
+            key = name if name not in models else f"{name} @ {figures['checkpoint_episodes']:.0f}"
+            if key in models:
+                raise ValueError(f"{name} at {figures['checkpoint_episodes']:.0f} episodes occurs twice")
+            models[key] = figures
+    return {"setup": {"env": envs.pop(), "parts": [output["setup"] for output in outputs]}, "models": models}
+
+
 def plot_replay_shares(results: dict[str, dict[str, float]], path: Path, title: str) -> None:
     """
     Bars of the share of replayed steps with the agent's influence and with movement by another cause, under uniform
@@ -345,14 +367,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--plot", type=Path, default=None, help="write a PNG of the replay shares here")
+    parser.add_argument("--from-json", type=Path, nargs="+", default=None,
+                        help="evaluate nothing: print and plot the figures of earlier --json outputs (one env)")  # fmt: skip
     parser.add_argument("--smoke", action="store_true", help="tiny 1D-Slide run, seconds")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     if args.smoke:
         output = smoke()
+    elif args.from_json:
+        output = merge_outputs([json.loads(path.read_text()) for path in args.from_json])
     else:
         if not args.model_runs:
-            parser.error("--model-runs is required (or --smoke)")
+            parser.error("--model-runs is required (or --smoke, or --from-json)")
         model_runs = [r for r in args.model_runs if r.is_dir()]
         output = run(model_runs, [r for r in args.policy_runs if r.is_dir()], args.episodes, args.random_episodes,
                      args.noise, args.rise_threshold, args.seed)  # fmt: skip

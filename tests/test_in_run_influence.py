@@ -123,3 +123,28 @@ def test_smoke_trains_a_run_and_writes_json(tmp_path: Path, monkeypatch: pytest.
     printed = capsys.readouterr().out
     assert printed.count("| OneDSlide-v0_cai-prio_s0 (20 episodes) |") == 2  # the influence and the motion table
     assert 0 <= figures["moved_uninfluenced_share"] <= figures["moved_share"] <= 1
+
+
+def test_from_json_merges_checkpoints_of_one_run_and_rejects_mixed_envs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any
+) -> None:
+    rng = np.random.default_rng(1)
+    box = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+    paths = []
+    for episodes in (500, 1000):
+        figures = script.evaluate(GainModel(), box, synthetic_episodes(rng), rise_threshold=0.02, n_actions=8, seed=0)
+        figures["checkpoint_episodes"] = float(episodes)
+        paths.append(tmp_path / f"at{episodes}.json")
+        paths[-1].write_text(json.dumps({"setup": {"env": "OneDSlide-v0"}, "models": {"run_s0": figures}}))
+    png = tmp_path / "merged.png"
+    monkeypatch.setattr(sys, "argv", ["in_run_influence.py", "--from-json", *map(str, paths), "--plot", str(png)])
+    script.main()
+    printed = capsys.readouterr().out
+    assert "| run_s0 (500 episodes) |" in printed and "| run_s0 @ 1000 (1000 episodes) |" in printed
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    other = json.loads(paths[0].read_text())
+    other["setup"]["env"] = "FetchPush-v4"
+    with pytest.raises(ValueError, match="one env"):
+        script.merge_outputs([json.loads(paths[1].read_text()), other])
+    with pytest.raises(ValueError, match="occurs twice"):
+        script.merge_outputs([json.loads(paths[0].read_text())] * 3)
