@@ -25,7 +25,7 @@ PRECISIONS = ("float32", "bfloat16", "auto")
 def has_native_bfloat16(device: th.device | str) -> bool:
     """
     Whether ``device`` runs bfloat16 matrix products in hardware. Where it does not, autocast still works but emulates
-    them and is several times *slower* than float32 (an AMD EPYC without AVX-512: 12x slower for a 4 x 256 minibatch of
+    them and is several times *slower* than float32 (an AMD EPYC without AVX-512: 12-13x slower for a 4 x 256 minibatch of
     500, see docs/performance.md).
 
     :param device: CPU: AVX-512 BF16 or AMX (torch's CPU capability checks); CUDA: ``torch.cuda.is_bf16_supported``
