@@ -223,6 +223,15 @@ def format_motion_table(results: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+#: Figures that the motion table and the replay-share plot read (``--json`` outputs of earlier versions lack them).
+MOTION_FIGURES = (
+    "moved_share", "moved_uninfluenced_share", "moved_step_roc_auc", "moved_step_average_precision",
+    "episode_spearman_moved_uninfluenced_steps", "mean_moved_uninfluenced_steps", "top_decile_moved_uninfluenced_steps",
+    "rank_replay_influence_share", "rank_replay_moved_uninfluenced_share", "motion_rank_replay_influence_share",
+    "motion_rank_replay_moved_uninfluenced_share",
+)  # fmt: skip
+
+
 def merge_outputs(outputs: list[dict[str, Any]]) -> dict[str, Any]:
     """
     Join earlier outputs of :func:`run` (e.g. one run's checkpoints evaluated one at a time) into one, for a table or
@@ -237,6 +246,11 @@ def merge_outputs(outputs: list[dict[str, Any]]) -> dict[str, Any]:
     models: dict[str, dict[str, float]] = {}
     for output in outputs:
         for name, figures in output["models"].items():
+            missing = [figure for figure in MOTION_FIGURES if figure not in figures]
+            if missing:
+                raise ValueError(
+                    f"{name} lacks {missing}: its JSON was written by an earlier in_run_influence.py; evaluate it again"
+                )
             key = name if name not in models else f"{name} @ {figures['checkpoint_episodes']:.0f}"
             if key in models:
                 raise ValueError(f"{name} at {figures['checkpoint_episodes']:.0f} episodes occurs twice")

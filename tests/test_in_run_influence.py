@@ -146,5 +146,9 @@ def test_from_json_merges_checkpoints_of_one_run_and_rejects_mixed_envs(
     other["setup"]["env"] = "FetchPush-v4"
     with pytest.raises(ValueError, match="one env"):
         script.merge_outputs([json.loads(paths[1].read_text()), other])
+    old = json.loads(paths[0].read_text())
+    del old["models"]["run_s0"]["rank_replay_influence_share"]
+    with pytest.raises(ValueError, match=r"run_s0 lacks \['rank_replay_influence_share'\].*evaluate it again"):
+        script.merge_outputs([old])
     with pytest.raises(ValueError, match="occurs twice"):
         script.merge_outputs([json.loads(paths[0].read_text())] * 3)
