@@ -125,7 +125,8 @@ def evaluate(
     n_episodes, n_steps = labels.shape
     scorer = CAIScorer(model, action_space, n_actions=n_actions, seed=seed)
     scores = scorer(obs[:, :-1].reshape(n_episodes * n_steps, -1)).reshape(n_episodes, n_steps)
-    moved = np.linalg.norm(np.diff(goals, axis=1), axis=-1) >= MOVED_THRESHOLD
+    displacement = np.linalg.norm(np.diff(goals, axis=1), axis=-1)  # (E, T): object displacement per step
+    moved = displacement >= MOVED_THRESHOLD
     risen = goals[:, 1:, -1].max(axis=1) - goals[:, 0, -1] >= rise_threshold
     episode_scores = scores.sum(axis=1)
     top = np.argsort(-episode_scores, kind="stable")[: max(1, n_episodes // 10)]
@@ -136,7 +137,7 @@ def evaluate(
     flat_labels, flat_scores, flat_moved = labels.ravel(), scores.ravel(), moved.ravel()
     other_cause = moved & ~labels
     mass = episode_priorities(episode_scores, "rank", 1.0)
-    motion_mass = episode_priorities(np.linalg.norm(np.diff(goals, axis=1), axis=-1).sum(axis=1), "rank", 1.0)
+    motion_mass = episode_priorities(displacement.sum(axis=1), "rank", 1.0)
     return {
         "n_episodes": float(n_episodes),
         "n_steps": float(labels.size),
@@ -287,7 +288,7 @@ def plot_replay_shares(results: dict[str, dict[str, float]], path: Path, title: 
     ):
         for i, ordering in enumerate(orderings):
             values = [f[ordering[column]] for f in results.values()]
-            bars = ax.bar(positions + (i - 1) * width, values, width, label=ordering[0])
+            bars = ax.bar(positions + (i - (len(orderings) - 1) / 2) * width, values, width, label=ordering[0])
             ax.bar_label(bars, fmt="%.2f", fontsize=7)
         ax.set_xticks(positions, names, fontsize=7)
         ax.set_ylabel("share")

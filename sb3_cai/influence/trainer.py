@@ -118,7 +118,8 @@ class CAIModelTrainer:
         precision: str = "float32",
         fused: bool | None = False,
     ) -> None:
-        resolve_precision(precision, "cpu")  # validates the name before anything is built
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
             raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
         if lr <= 0:
