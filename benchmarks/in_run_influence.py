@@ -259,6 +259,27 @@ def merge_outputs(outputs: list[dict[str, Any]]) -> dict[str, Any]:
     return {"setup": {"env": envs.pop(), "parts": [output["setup"] for output in outputs]}, "models": models}
 
 
+def tick_label(name: str, checkpoint_episodes: float, width: int = 22) -> str:
+    """
+    A bar group's label: the run name without the ``" @ N"`` that tells checkpoints of one run apart (the episodes
+    follow on their own line), broken at underscores into lines of at most ``width`` characters where it can be.
+
+    :param name: Key of the model in :func:`run`'s output.
+    :param checkpoint_episodes: Episodes the model's checkpoint had trained.
+    :param width: Line length to aim for.
+    :return: The multi-line label.
+    """
+    lines: list[str] = []
+    for part in name.split(" @ ")[0].split("_"):
+        if lines and len(lines[-1]) + 1 + len(part) <= width:
+            lines[-1] += "_" + part
+        else:
+            if lines:
+                lines[-1] += "_"
+            lines.append(part)
+    return "\n".join([*lines, f"({checkpoint_episodes:.0f} episodes)"])
+
+
 def plot_replay_shares(results: dict[str, dict[str, float]], path: Path, title: str) -> None:
     """
     Bars of the share of replayed steps with the agent's influence and with movement by another cause, under uniform
@@ -281,7 +302,7 @@ def plot_replay_shares(results: dict[str, dict[str, float]], path: Path, title: 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=False)
     width = 0.8 / len(orderings)
     positions = np.arange(len(results))
-    names = [f"{name}\n({f['checkpoint_episodes']:.0f} episodes)" for name, f in results.items()]
+    names = [tick_label(name, f["checkpoint_episodes"]) for name, f in results.items()]
     for ax, column, label in (
         (axes[0], 1, "replayed steps with the agent's influence"),
         (axes[1], 2, "replayed steps moved without influence"),

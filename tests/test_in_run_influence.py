@@ -152,3 +152,13 @@ def test_from_json_merges_checkpoints_of_one_run_and_rejects_mixed_envs(
         script.merge_outputs([old])
     with pytest.raises(ValueError, match="occurs twice"):
         script.merge_outputs([json.loads(paths[0].read_text())] * 3)
+
+
+def test_tick_label_drops_the_checkpoint_suffix_and_breaks_at_underscores() -> None:
+    label = script.tick_label("FetchRotTable-v0_cai-prio-fast_s1 @ 3000", 3000.0)
+    assert label == "FetchRotTable-v0_\ncai-prio-fast_s1\n(3000 episodes)"
+    # the lines put back together give the run name exactly
+    assert "".join(label.split("\n")[:-1]) == "FetchRotTable-v0_cai-prio-fast_s1"
+    assert script.tick_label("short_name", 1500.0) == "short_name\n(1500 episodes)"
+    # a name without underscores stays whole, however long
+    assert script.tick_label("a" * 30, 10.0) == "a" * 30 + "\n(10 episodes)"
