@@ -472,6 +472,13 @@ def main(argv: list[str] | None = None) -> int:
         if any(codes):
             print(f"some runs failed: see the logs in {runs_dir}", file=sys.stderr)
     summary_arms, summary_seeds = study_arms_and_seeds(args.env, names, args.seeds, runs_dir)
+    if args.summarize_only and not any(
+        read_results(runs_dir / run_name(args.env, arm, seed)) for arm in summary_arms for seed in summary_seeds
+    ):
+        raise SystemExit(
+            f"no evaluations of {args.env} for arms {summary_arms} and seeds {summary_seeds} in {runs_dir}: nothing to"
+            " summarize (is --out the study's folder?); the summary files there are left as they are"
+        )
     if summary_arms != names or summary_seeds != sorted(args.seeds):
         print(f"the summary covers every run found in {runs_dir}: arms {summary_arms}, seeds {summary_seeds}")
     summary = summarize(args.env, summary_arms, summary_seeds, runs_dir, out)

@@ -136,9 +136,21 @@ def test_arms_alone_are_a_study_and_nothing_is_an_error(tmp_path: Path) -> None:
     bench = load_benchmark("sample_efficiency")
     out = tmp_path / "se"
     common = ["--env", "OneDSlide-v0", "--seeds", "0", "--out", str(out), "--summarize-only"]
-    assert bench.main(["--presets", "--arm", "prio-a0.5", "cai-prio", "cai.alpha=0.5", *common]) == 0
+    arm = ["--presets", "--arm", "prio-a0.5", "cai-prio", "cai.alpha=0.5"]
+    # no run has an evaluation yet: a summary of nothing is refused, and an earlier summary is not overwritten
+    out.mkdir()
+    (out / "OneDSlide-v0_summary.md").write_text("earlier summary")
+    with pytest.raises(SystemExit, match=r"no evaluations of OneDSlide-v0 for arms \['prio-a0.5'\] and seeds \[0\]"):
+        bench.main([*arm, *common])
+    assert (out / "OneDSlide-v0_summary.md").read_text() == "earlier summary"
+    # one evaluation of the arm alone makes it a study of its own
+    run_dir = out / "runs" / "OneDSlide-v0_prio-a0.5_s0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "results.csv").write_text("episode,timesteps,success_rate,mean_return,wall_time_s\n4,120,0.5,-10.0,3.0\n")
+    assert bench.main([*arm, *common]) == 0
     summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
-    assert list(summary["presets"]) == ["prio-a0.5"] and summary["presets"]["prio-a0.5"]["seeds"] == {}
+    assert list(summary["presets"]) == ["prio-a0.5"]
+    assert summary["presets"]["prio-a0.5"]["seeds"]["0"]["final_success"] == 0.5
     with pytest.raises(SystemExit, match="nothing to run"):
         bench.main(["--presets", *common])
 
