@@ -40,6 +40,11 @@ def has_native_bfloat16(device: th.device | str) -> bool:
     return False
 
 
+def _check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+
+
 def resolve_precision(precision: str, device: th.device | str) -> str:
     """
     The arithmetic a trainer will use: ``precision`` itself, or for ``"auto"`` ``"bfloat16"`` where
@@ -49,8 +54,7 @@ def resolve_precision(precision: str, device: th.device | str) -> str:
     :param device: Device of the model's parameters.
     :return: ``"float32"`` or ``"bfloat16"``.
     """
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    _check_precision(precision)
     if precision == "auto":
         return "bfloat16" if has_native_bfloat16(device) else "float32"
     return precision
@@ -118,8 +122,7 @@ class CAIModelTrainer:
         precision: str = "float32",
         fused: bool | None = False,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        _check_precision(precision)  # before anything is built
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
             raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
         if lr <= 0:
