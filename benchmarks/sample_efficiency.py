@@ -23,6 +23,11 @@ with the first preset like presets are.
 With ``--set eval.stop_at_success=0.8`` a run ends once it reaches 80 % test success (the CAI arms of a study
 whose budget is sized for HER); the runner counts such a run as finished.
 
+The exit status is 1 when a run failed (its log is ``OUT/runs/<run>.log``; the summary of the others is still
+written). When no run of the env has an evaluation yet, nothing is summarized: the script stops with an error and
+leaves the summary files in ``OUT`` as they are (with ``--summarize-only`` too, so that a wrong ``--out`` cannot
+overwrite a study's summary with an empty one).
+
 ``--smoke`` runs a tiny version in about a minute (used by the test suite).
 """
 
@@ -291,6 +296,10 @@ def cai_diagnostics(run_dir: Path) -> dict[str, float | None]:
     return out
 
 
+class NoEvaluationsError(ValueError):
+    """None of the runs to summarize has an evaluation yet."""
+
+
 def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path, out: Path) -> dict[str, Any]:
     """Collect the runs into a CSV, a plot and a summary (JSON and Markdown).
 
@@ -299,17 +308,21 @@ def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path,
     :param seeds: Seeds.
     :param runs_dir: Parent folder of the run directories.
     :param out: Output folder.
+    :raises NoEvaluationsError: when none of the runs has an evaluation yet; nothing in ``out`` is written then, so an
+        earlier summary there is kept.
     """
     env_name = env_short_id(env_id)
-    curves: dict[str, dict[int, list[dict[str, float]]]] = {}
+    curves = {preset: {seed: read_results(runs_dir / run_name(env_id, preset, seed)) for seed in seeds} for preset in presets}
+    if not any(rows for per_seed in curves.values() for rows in per_seed.values()):
+        raise NoEvaluationsError(
+            f"no evaluations of {env_id} for arms {presets} and seeds {seeds} in {runs_dir}: nothing to"
+            " summarize (is --out the study's folder?); the summary files there are left as they are"
+        )
     with (out / f"{env_name}_success.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["preset", "seed", "episode", "success"])
-        for preset in presets:
-            curves[preset] = {}
-            for seed in seeds:
-                rows = read_results(runs_dir / run_name(env_id, preset, seed))
-                curves[preset][seed] = rows
+        for preset, per_seed in curves.items():
+            for seed, rows in per_seed.items():
                 for row in rows:
                     writer.writerow([preset, seed, int(row["episode"]), row["success_rate"]])
     summary: dict[str, Any] = {"env": env_id, "presets": {}}
@@ -462,6 +475,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(set(names)) != len(names):
         raise SystemExit(f"arm names must be unique, got {names}")
     jobs = [(arm, seed) for seed in args.seeds for arm in arms]
+    failed = False
     if not args.summarize_only:
         start = time.time()
         with ThreadPoolExecutor(max_workers=args.workers) as pool:
@@ -469,21 +483,18 @@ def main(argv: list[str] | None = None) -> int:
                 pool.map(lambda job: launch(args.env, job[0], job[1], args.episodes, runs_dir, overrides, args.threads), jobs)
             )
         print(f"{len(jobs)} runs, exit codes {codes}, {time.time() - start:.0f} s")
-        if any(codes):
-            print(f"some runs failed: see the logs in {runs_dir}", file=sys.stderr)
+        failed = any(codes)
+        if failed:
+            print(f"some runs failed: see the logs in {runs_dir}; the exit status says so", file=sys.stderr)
     summary_arms, summary_seeds = study_arms_and_seeds(args.env, names, args.seeds, runs_dir)
-    if args.summarize_only and not any(
-        read_results(runs_dir / run_name(args.env, arm, seed)) for arm in summary_arms for seed in summary_seeds
-    ):
-        raise SystemExit(
-            f"no evaluations of {args.env} for arms {summary_arms} and seeds {summary_seeds} in {runs_dir}: nothing to"
-            " summarize (is --out the study's folder?); the summary files there are left as they are"
-        )
     if summary_arms != names or summary_seeds != sorted(args.seeds):
         print(f"the summary covers every run found in {runs_dir}: arms {summary_arms}, seeds {summary_seeds}")
-    summary = summarize(args.env, summary_arms, summary_seeds, runs_dir, out)
+    try:
+        summary = summarize(args.env, summary_arms, summary_seeds, runs_dir, out)
+    except NoEvaluationsError as error:
+        raise SystemExit(str(error)) from None
     print(summary_markdown(summary))
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -164,3 +164,29 @@ def test_found_runs_parses_run_directories_of_one_env(tmp_path: Path) -> None:
     assert bench.found_runs("cai_envs:OneDSlide-v0", tmp_path) == {"cai-prio-a0.5": [12], "her": [0, 2]}
     assert bench.study_arms_and_seeds("OneDSlide-v0", ["x"], [5], tmp_path) == (["x", "cai-prio-a0.5", "her"], [0, 2, 5, 12])
     assert bench.found_runs("OneDSlide-v0", tmp_path / "missing") == {}
+
+
+def test_failed_runs_set_the_exit_status_and_never_overwrite_a_summary(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    bench = load_benchmark("sample_efficiency")
+    out = tmp_path / "se"
+    out.mkdir()
+    (out / "OneDSlide-v0_summary.md").write_text("earlier summary")
+    codes = {"her": 0, "cai-prio": 1}
+    monkeypatch.setattr(bench, "launch", lambda env_id, arm, seed, *rest: codes[arm[0]])
+    command = ["--env", "OneDSlide-v0", "--presets", "her", "cai-prio", "--seeds", "0", "--out", str(out), "--episodes", "4"]
+    # every run "ran" but none left an evaluation: no summary of nothing, the earlier one stays
+    with pytest.raises(SystemExit, match=r"no evaluations of OneDSlide-v0 for arms \['her', 'cai-prio'\]"):
+        bench.main(command)
+    assert (out / "OneDSlide-v0_summary.md").read_text() == "earlier summary"
+    # the baseline has an evaluation, the CAI run failed: the summary is written and the exit status is 1
+    run_dir = out / "runs" / "OneDSlide-v0_her_s0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "results.csv").write_text("episode,timesteps,success_rate,mean_return,wall_time_s\n4,120,0.25,-10.0,3.0\n")
+    assert bench.main(command) == 1
+    summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
+    assert summary["presets"]["her"]["seeds"]["0"]["final_success"] == 0.25
+    assert summary["presets"]["cai-prio"]["seeds"] == {}
+    codes["cai-prio"] = 0
+    assert bench.main(command) == 0
