@@ -332,8 +332,8 @@ def summarize(env_id: str, presets: list[str], seeds: list[int], runs_dir: Path,
             if not rows:
                 continue  # not started (yet): not counted as a seed
             entry["seeds"][seed] = {
-                "episodes_trained": rows[-1]["episode"] if rows else 0,
-                "final_success": rows[-1]["success_rate"] if rows else None,
+                "episodes_trained": rows[-1]["episode"],
+                "final_success": rows[-1]["success_rate"],
                 "episodes_to_50": episodes_to_reach(rows, 0.5),
                 "episodes_to_80": episodes_to_reach(rows, 0.8),
                 **time_split(runs_dir / run_name(env_id, preset, seed)),
