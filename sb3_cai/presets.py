@@ -9,11 +9,13 @@ preset                        prioritization  bonus  active  notes
 ``her``                       uniform         no     no      the baseline (random ε 0.3)
 ``cai-prio``                  rank            no     no      the paper's largest single gain
 ``cai-prio-fast``             rank            no     no      ``cai-prio`` with cheap model rounds
+``cai-prio-es``               rank            no     no      ``cai-prio``, rounds stopped early
 ``cai-bonus``                 uniform         yes    no
 ``cai-active``                uniform         no     yes     random ε off (0) in active runs
 ``cai-prio-bonus``            rank            yes    no
 ``cai-prio-active``           rank            no     yes
 ``cai-all``                   rank            yes    yes
+``cai-all-es``                rank            yes    yes     ``cai-all``, rounds stopped early
 ``cai-intrinsic``             uniform         yes    no      no HER, bonus-only reward
 ============================  ==============  =====  ======  =====================================
 
@@ -141,16 +143,32 @@ FAST_MODEL_TRAINING: Config = {
     "model_fused_adam": True,
 }
 
+#: The paper's model rounds (its schedule of minibatches, float32, plain Adam) that end early once the held-out NLL,
+#: checked every 1,000 minibatches, stopped improving (patience 2; the last weights are kept), with the newest 1,000
+#: episodes rescored between full rescores. These are the ``cai-prio-es`` / ``cai-all-es`` runs of the results page:
+#: on FetchPickAndPlace prioritization with them reached 50 % success in 2.2x fewer episodes than HER, where the cheap
+#: rounds of :data:`FAST_MODEL_TRAINING` did not beat HER (docs/results_sample_efficiency.md). Merge it into any CAI
+#: preset's ``cai`` section.
+EARLY_STOPPED_MODEL_TRAINING: Config = {
+    "early_stopping": True,
+    "rescore_newest_only": 1_000,
+}
+
 #: What each preset changes relative to :data:`BASE_CONFIG`.
 PRESETS: dict[str, Config] = {
     "her": {},
     "cai-prio": {"cai": {"prioritization": "rank"}},
     "cai-prio-fast": {"cai": {"prioritization": "rank", **FAST_MODEL_TRAINING}},
+    "cai-prio-es": {"cai": {"prioritization": "rank", **EARLY_STOPPED_MODEL_TRAINING}},
     "cai-bonus": {"cai": {"bonus": True}},
     "cai-active": {"cai": {"active": True}, "agent": {"random_eps": 0.0}},
     "cai-prio-bonus": {"cai": {"prioritization": "rank", "bonus": True}},
     "cai-prio-active": {"cai": {"prioritization": "rank", "active": True}, "agent": {"random_eps": 0.0}},
     "cai-all": {"cai": {"prioritization": "rank", "bonus": True, "active": True}, "agent": {"random_eps": 0.0}},
+    "cai-all-es": {
+        "cai": {"prioritization": "rank", "bonus": True, "active": True, **EARLY_STOPPED_MODEL_TRAINING},
+        "agent": {"random_eps": 0.0},
+    },
     # Bonus-only reward in [0, λ·max_score]: the cap at 0 that protects the sparse task reward would zero it, so it is lifted.
     "cai-intrinsic": {"cai": {"bonus": True, "extrinsic_scale": 0.0, "reward_max": 1.0}, "her": {"enabled": False}},
 }

@@ -146,11 +146,13 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
     "her": ("uniform", False, False, 0.3, True),
     "cai-prio": ("rank", False, False, 0.3, True),
     "cai-prio-fast": ("rank", False, False, 0.3, True),
+    "cai-prio-es": ("rank", False, False, 0.3, True),
     "cai-bonus": ("uniform", True, False, 0.3, True),
     "cai-active": ("uniform", False, True, 0.0, True),
     "cai-prio-bonus": ("rank", True, False, 0.3, True),
     "cai-prio-active": ("rank", False, True, 0.0, True),
     "cai-all": ("rank", True, True, 0.0, True),
+    "cai-all-es": ("rank", True, True, 0.0, True),
     "cai-intrinsic": ("uniform", True, False, 0.3, False),
 }
 
@@ -193,6 +195,30 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
     paper = training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))
     assert (paper["early_stopping"], paper["restore_best"], paper["rescore_newest_only"]) == (False, False, None)
     assert paper["trainer_kwargs"] == {"precision": "float32", "fused": False}
+
+
+@pytest.mark.parametrize(("preset", "arm_of"), [("cai-prio-es", "cai-prio"), ("cai-all-es", "cai-all")])
+def test_es_presets_are_the_arms_of_the_fetchpickandplace_runs(preset: str, arm_of: str) -> None:
+    """``cai-prio-es`` / ``cai-all-es`` are the ``--arm NAME PRESET cai.early_stopping=true cai.rescore_newest_only=1000``
+    runs of the results page: the same configuration as those runs' saved config.yaml, apart from the run's own keys,
+    and the model-training callback gets the paper's rounds with early stopping."""
+    config = make_config(preset, "FetchPickAndPlace-v4")
+    assert config["preset"] == preset
+    arm = make_config(arm_of, "FetchPickAndPlace-v4", {"cai": {"early_stopping": True, "rescore_newest_only": 1000}})
+    assert {**config, "preset": arm_of} == arm
+    run_dir = REPO / "results" / "sample_efficiency_pickandplace" / "runs" / f"FetchPickAndPlace-v4_{preset}_s0"
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    for section in ("agent", "her", "cai", "eval"):
+        assert saved[section] == config[section], section
+    kwargs = training_callback_kwargs(config)
+    assert (kwargs["early_stopping"], kwargs["validation_every"], kwargs["validate_first"], kwargs["restore_best"]) == (
+        True,
+        1000,
+        False,
+        False,
+    )
+    assert kwargs["rescore_newest_only"] == 1000
+    assert kwargs["trainer_kwargs"] == {"precision": "float32", "fused": False}
 
 
 def test_preset_table_matches_the_docs() -> None:
