@@ -157,6 +157,14 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
 }
 
 
+def model_round_settings(config: dict[str, Any]) -> tuple[Any, ...]:
+    """How the model-training callback built from ``config`` ends and rescores a round: early stopping, validation
+    interval, check before the round, restore the best weights, newest-episodes rescoring, trainer precision / Adam."""
+    kwargs = training_callback_kwargs(config)
+    keys = ("early_stopping", "validation_every", "validate_first", "restore_best", "rescore_newest_only", "trainer_kwargs")
+    return tuple(kwargs[key] for key in keys)
+
+
 def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_runs() -> None:
     """``cai-prio-fast`` is the ``--arm cai-prio-fast cai-prio ...`` of the FetchPush runs in the results page (their
     saved config), except that it asks for bfloat16 model training only where the hardware has it (``"auto"``; the
@@ -182,19 +190,10 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
     run_dir = REPO / "results" / "sample_efficiency_paper_ddpg" / "runs" / "FetchPush-v4_cai-prio-fast_s0"
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["cai"] == {**fast["cai"], "model_precision": "bfloat16"}
-    kwargs = training_callback_kwargs(fast)
-    assert (kwargs["early_stopping"], kwargs["validation_every"], kwargs["validate_first"], kwargs["restore_best"]) == (
-        True,
-        500,
-        True,
-        True,
-    )
-    assert kwargs["rescore_newest_only"] == 1000
-    assert kwargs["trainer_kwargs"] == {"precision": "auto", "fused": True}
+    assert model_round_settings(fast) == (True, 500, True, True, 1000, {"precision": "auto", "fused": True})
     # The paper's own preset keeps the paper's procedure.
-    paper = training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))
-    assert (paper["early_stopping"], paper["restore_best"], paper["rescore_newest_only"]) == (False, False, None)
-    assert paper["trainer_kwargs"] == {"precision": "float32", "fused": False}
+    paper = make_config("cai-prio", "FetchPush-v4")
+    assert model_round_settings(paper) == (False, 1000, False, False, None, {"precision": "float32", "fused": False})
 
 
 @pytest.mark.parametrize(("preset", "arm_of"), [("cai-prio-es", "cai-prio"), ("cai-all-es", "cai-all")])
@@ -210,15 +209,7 @@ def test_es_presets_are_the_arms_of_the_fetchpickandplace_runs(preset: str, arm_
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     for section in ("agent", "her", "cai", "eval"):
         assert saved[section] == config[section], section
-    kwargs = training_callback_kwargs(config)
-    assert (kwargs["early_stopping"], kwargs["validation_every"], kwargs["validate_first"], kwargs["restore_best"]) == (
-        True,
-        1000,
-        False,
-        False,
-    )
-    assert kwargs["rescore_newest_only"] == 1000
-    assert kwargs["trainer_kwargs"] == {"precision": "float32", "fused": False}
+    assert model_round_settings(config) == (True, 1000, False, False, 1000, {"precision": "float32", "fused": False})
 
 
 def test_preset_table_matches_the_docs() -> None:
