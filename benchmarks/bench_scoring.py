@@ -70,12 +70,15 @@ def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int, 
     chunk_rows = [rows] * n_chunks + ([last * n_actions] if last else [])
 
     def run_chunks(my_rows: list[int]) -> None:
+        # Layer outputs go to two preallocated buffers, as in the scorer: fresh multi-MiB outputs per product would
+        # cost page faults that are not matmul work (docs/performance.md).
+        buffers = [th.empty(rows * max(widths)), th.empty(rows * max(widths))]
         with th.inference_mode():
             for r in my_rows:
                 x = x0[:r]
-                for (w, b), (n_in, _) in zip(weights[:-2], shapes[:-2], strict=True):
+                for index, ((w, b), (n_in, n_out)) in enumerate(zip(weights[:-2], shapes[:-2], strict=True)):
                     assert x.shape[1] == n_in
-                    x = th.addmm(b, x, w)
+                    x = th.addmm(b, x, w, out=buffers[index % 2][: r * n_out].view(r, n_out))
                 th.addmm(weights[-2][1], x, weights[-2][0])
                 th.addmm(weights[-1][1], x, weights[-1][0])
 

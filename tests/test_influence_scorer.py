@@ -168,6 +168,37 @@ def test_chunk_threads_match_one_thread(n_threads: int) -> None:
     assert th.get_num_threads() == process_threads  # the workers' set_num_threads(1) does not leak
 
 
+def test_activation_buffers_are_pooled_and_reused() -> None:
+    model = trained_like_model()
+    obs = np.random.default_rng(4).normal(size=(50, 25))
+    space = spaces.Box(-1, 1, (4,))
+    scorer = CAIScorer(model, space, seed=5, chunk_size=4, n_threads=2)
+
+    def pooled() -> list[tuple[th.Tensor, th.Tensor]]:
+        items = []
+        while not scorer._workspaces.empty():
+            items.append(scorer._workspaces.get_nowait())
+        for item in items:
+            scorer._workspaces.put(item)
+        return items
+
+    candidates = scorer.sample_actions(50)
+    first = scorer.action_scores(obs, candidates)
+    buffers = pooled()
+    assert 1 <= len(buffers) <= 2  # at most one per thread at work, each sized for a full chunk of 4 × 32 rows
+    assert all(b.numel() == model.new_workspace_size(4 * 32) for pair in buffers for b in pair)
+    pointers = {pair[0].data_ptr() for pair in buffers}
+    np.testing.assert_array_equal(scorer.action_scores(obs, candidates), first)  # used buffers: same results
+    assert {pair[0].data_ptr() for pair in pooled()} == pointers  # the second call reused them
+    np.testing.assert_allclose(
+        CAIScorer(model, space, n_threads=1).action_scores(obs, candidates), first, rtol=1e-5, atol=1e-7
+    )
+    # More candidates per state than the buffers were sized for: they are replaced by larger ones.
+    contributions = scorer.action_scores(obs[:4], np.random.default_rng(0).uniform(-1, 1, (4, 40, 4)))
+    assert contributions.shape == (4, 40)
+    assert max(pair[0].numel() for pair in pooled()) == model.new_workspace_size(4 * 40)
+
+
 def test_chunk_threads_auto_choice_and_errors() -> None:
     space = spaces.Box(-1, 1, (4,))
     assert CAIScorer(trained_like_model(), space).n_threads == th.get_num_threads()  # CAIModel on the CPU

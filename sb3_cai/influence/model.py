@@ -4,6 +4,7 @@ import importlib
 import math
 import os
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import torch as th
@@ -266,16 +267,22 @@ class CAIModel(nn.Module):
             x = activation(layer(x))
         return self._heads(x)
 
-    def forward_expanded(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def forward_expanded(
+        self, obs: th.Tensor, actions: th.Tensor, workspace: Sequence[th.Tensor] | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
         """
         Predict for ``K`` actions per observation: the scorer's batched query.
 
         In eval mode this computes the observation's share of the first layer once per observation instead of once per
-        (observation, action) pair; the result equals ``forward`` on the repeated observations up to rounding. In
-        training mode it simply calls :meth:`forward` (BatchNorm must then see the repeated batch).
+        (observation, action) pair, and a Tanh network runs in its exact sigmoid form (see :meth:`_eval_layers`); the
+        result equals ``forward`` on the repeated observations up to rounding. In training mode it simply calls
+        :meth:`forward` (BatchNorm must then see the repeated batch).
 
         :param obs: Observations of shape (N, obs_dim).
         :param actions: Actions of shape (N, K, action_dim).
+        :param workspace: Optional buffers from :meth:`new_workspace` for the hidden activations (eval mode without
+            autograd only). Reused across calls, they spare the allocation of several megabytes per call, which on
+            Linux also means thousands of page faults per call (docs/performance.md). The outputs never alias them.
         :return: ``(mean, var)``, each of shape (N, K, target_dim).
         """
         if obs.ndim != 2 or actions.ndim != 3 or obs.shape[0] != actions.shape[0]:
@@ -283,30 +290,110 @@ class CAIModel(nn.Module):
                 f"obs must be (N, obs_dim) and actions (N, K, action_dim), got {tuple(obs.shape)} and {tuple(actions.shape)}"
             )
         n_states, n_actions = actions.shape[:2]
+        rows = n_states * n_actions
         if self.training:
-            flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(n_states * n_actions, -1)
-            mean, var = self(flat_obs, actions.reshape(n_states * n_actions, -1))
+            flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(rows, -1)
+            mean, var = self(flat_obs, actions.reshape(rows, -1))
             return mean.view(n_states, n_actions, -1), var.view(n_states, n_actions, -1)
         self._check_inputs(obs, actions[:, 0])
+        buffers = None if workspace is None else self._check_workspace(workspace, rows, obs)
         if self.input_norm is not None:
             obs, actions = self._normalize_split(obs, actions)
-        first = self.hidden[0]
-        assert isinstance(first, nn.Linear)
-        weight, bias = first.weight, first.bias
+        (obs_weight, action_weight, first_bias), *hidden, (head_weight, head_bias) = self._eval_layers()
         # W [s; a] + b = (W_s s + b) + W_a a: the observation part is shared by the K actions.
-        obs_part = F.linear(obs, weight[:, : self.obs_dim], bias)  # (N, H)
-        action_weight = weight[:, self.obs_dim :].t().contiguous()  # (A, H), tiny; a strided operand is slower
-        action_part = actions.reshape(n_states * n_actions, self.action_dim) @ action_weight
-        x = action_part.view(n_states, n_actions, -1).add_(obs_part.unsqueeze(1)).view(n_states * n_actions, -1)
-        x = _activate(self.activations[0], x)
-        for layer, activation in zip(self.hidden[1:], self.activations[1:], strict=True):
-            x = _activate(activation, layer(x))
+        obs_part = F.linear(obs, obs_weight, first_bias)  # (N, H)
+        flat_actions = actions.reshape(rows, self.action_dim)
+        if buffers is None:
+            x = flat_actions @ action_weight
+        else:
+            x = th.mm(flat_actions, action_weight, out=buffers[0][: rows * action_weight.shape[1]].view(rows, -1))
+        x.view(n_states, n_actions, -1).add_(obs_part.unsqueeze(1))
+        activate = th.Tensor.sigmoid_ if self._tanh_as_sigmoid else partial(_activate, self.activations[0])
+        x = activate(x)
+        for index, (weight, bias) in enumerate(hidden, start=1):
+            if buffers is None:
+                x = F.linear(x, weight, bias)
+            else:
+                out = buffers[index % 2][: rows * weight.shape[0]].view(rows, -1)
+                x = th.addmm(bias, x, weight.t(), out=out)
+            x = activate(x)
         # Both heads in one matrix product: a (rows × 256) @ (256 × 2D) product instead of two skinny ones.
-        head_weight = th.cat([self.mean_head.weight, self.var_head.weight])
-        head_bias = th.cat([self.mean_head.bias, self.var_head.bias])
         mean, var_head = F.linear(x, head_weight, head_bias).split(self.target_dim, dim=-1)
         var = self._variance(var_head)
         return mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
+
+    def new_workspace(self, rows: int) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Buffers for :meth:`forward_expanded` on up to ``rows = N · K`` (state, action) pairs: two flat tensors of
+        ``rows · max(hidden_sizes)`` elements in the model's dtype on its device.
+
+        :param rows: The largest ``N · K`` they will serve.
+        """
+        size = self.new_workspace_size(rows)
+        weight = self.hidden[0].weight
+        return (
+            th.empty(size, dtype=weight.dtype, device=weight.device),
+            th.empty(size, dtype=weight.dtype, device=weight.device),
+        )
+
+    def new_workspace_size(self, rows: int) -> int:
+        """
+        Elements of each buffer of :meth:`new_workspace` for ``rows`` (state, action) pairs.
+
+        :param rows: ``N · K``.
+        """
+        if not isinstance(rows, int) or isinstance(rows, bool) or rows < 1:
+            raise ValueError(f"rows must be a positive integer, got {rows!r}")
+        return rows * max(int(layer.out_features) for layer in self.hidden if isinstance(layer, nn.Linear))
+
+    def _check_workspace(self, workspace: Sequence[th.Tensor], rows: int, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        if th.is_grad_enabled():
+            raise RuntimeError("forward_expanded(workspace=...) needs torch.no_grad() or torch.inference_mode()")
+        needed = self.new_workspace_size(rows)
+        if len(workspace) != 2 or any(
+            not isinstance(buffer, th.Tensor) or buffer.ndim != 1 or buffer.numel() < needed for buffer in workspace
+        ):
+            raise ValueError(f"workspace must be two 1-D tensors of at least {needed} elements (see new_workspace)")
+        if any(buffer.dtype != obs.dtype or buffer.device != obs.device for buffer in workspace):
+            raise TypeError(f"workspace must have the inputs' dtype {obs.dtype} and device {obs.device}")
+        return workspace[0], workspace[1]
+
+    @property
+    def _tanh_as_sigmoid(self) -> bool:
+        """Whether the eval-mode batched query runs the Tanh network in its exact sigmoid form (see
+        :meth:`_eval_layers`)."""
+        return all(type(activation) is nn.Tanh for activation in self.activations)
+
+    def _eval_layers(self) -> list[tuple[th.Tensor, ...]]:
+        """
+        The weights of the eval-mode batched query: ``(W_s, W_a^T, b)`` of the first layer split into its observation
+        and action parts, ``(W, b)`` of every further hidden layer, and the two heads stacked into one ``(W, b)``.
+
+        A Tanh network is rewritten in its sigmoid form, which computes the same function (up to rounding) with a
+        cheaper activation: ``tanh(z) = 2 σ(2z) − 1``, so with ``g = σ(2z)`` in place of each hidden output ``h = 2g − 1``
+        the first layer takes ``2W, 2b``, every further hidden layer ``4W, 2(b − W 1)`` and the heads ``2W, b − W 1``
+        (torch's vectorised ``sigmoid`` is about 3× faster than its ``tanh`` on AVX2 CPUs; docs/performance.md).
+        """
+        first = self.hidden[0]
+        heads = (self.mean_head, self.var_head)
+        assert isinstance(first, nn.Linear) and all(isinstance(layer, nn.Linear) for layer in self.hidden)
+        sigmoid_form = self._tanh_as_sigmoid
+        weight, bias = first.weight, first.bias
+        if sigmoid_form:
+            weight, bias = 2.0 * weight, 2.0 * bias
+        # The action part is transposed once here: a strided (A, H) operand is slower.
+        layers: list[tuple[th.Tensor, ...]] = [(weight[:, : self.obs_dim], weight[:, self.obs_dim :].t().contiguous(), bias)]
+        for layer in self.hidden[1:]:
+            weight, bias = layer.weight, layer.bias
+            if sigmoid_form:
+                weight, bias = 4.0 * weight, 2.0 * (bias - weight.sum(dim=1))
+            layers.append((weight, bias))
+        head_weight = th.cat([head.weight for head in heads])
+        head_bias = th.cat([head.bias for head in heads])
+        if sigmoid_form:
+            head_weight, head_bias = 2.0 * head_weight, head_bias - head_weight.sum(dim=1)
+        layers.append((head_weight, head_bias))
+        return layers
 
     def _normalize_split(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Eval-mode input BatchNorm applied to the observation and the action parts separately (it is per-feature)."""

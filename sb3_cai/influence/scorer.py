@@ -1,5 +1,6 @@
 """From raw observations to CAI scores: sample actions, query the forward model in one batched pass, estimate the KL."""
 
+import queue
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -123,6 +124,9 @@ class CAIScorer:
         self._rng = np.random.default_rng(seed)
         self._low = self.action_space.low.astype(np.float64)
         self._range = self.action_space.high.astype(np.float64) - self._low
+        # Activation buffers of a CAIModel on the CPU, one per thread at work, reused from chunk to chunk and call to
+        # call (see CAIModel.forward_expanded's workspace): a few MiB that spare thousands of page faults per chunk.
+        self._workspaces: queue.SimpleQueue[tuple[th.Tensor, th.Tensor]] = queue.SimpleQueue()
 
     @property
     def rng(self) -> np.random.Generator:
@@ -272,11 +276,27 @@ class CAIScorer:
                     future.cancel()
                 raise
 
+    def _forward_with_workspace(self, model: CAIModel, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``model.forward_expanded`` with activation buffers taken from (and given back to) the scorer's pool."""
+        rows = actions.shape[0] * actions.shape[1]
+        try:
+            workspace = self._workspaces.get_nowait()
+        except queue.Empty:
+            workspace = model.new_workspace(max(rows, self.chunk_size * self.n_actions))
+        if workspace[0].numel() < model.new_workspace_size(rows) or workspace[0].dtype != obs.dtype:
+            workspace = model.new_workspace(rows)  # a larger K of candidates, or another dtype: replace it
+        try:
+            return model.forward_expanded(obs, actions, workspace=workspace)
+        finally:
+            self._workspaces.put(workspace)
+
     def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""
         n_states, n_actions = actions.shape[:2]
         forward_expanded = getattr(self.model, "forward_expanded", None)
-        if callable(forward_expanded):
+        if isinstance(self.model, CAIModel) and self.device.type == "cpu":
+            mean, var = self._forward_with_workspace(self.model, obs, actions)
+        elif callable(forward_expanded):
             mean, var = forward_expanded(obs, actions)
         else:
             flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(n_states * n_actions, -1)
