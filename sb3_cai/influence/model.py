@@ -330,7 +330,7 @@ class CAIModel(nn.Module):
         :param rows: The largest ``N · K`` they will serve.
         """
         size = self.new_workspace_size(rows)
-        weight = self.hidden[0].weight
+        weight = self._hidden_linears()[0].weight
         return (
             th.empty(size, dtype=weight.dtype, device=weight.device),
             th.empty(size, dtype=weight.dtype, device=weight.device),
@@ -344,7 +344,12 @@ class CAIModel(nn.Module):
         """
         if not isinstance(rows, int) or isinstance(rows, bool) or rows < 1:
             raise ValueError(f"rows must be a positive integer, got {rows!r}")
-        return rows * max(int(layer.out_features) for layer in self.hidden if isinstance(layer, nn.Linear))
+        return rows * max(layer.out_features for layer in self._hidden_linears())
+
+    def _hidden_linears(self) -> list[nn.Linear]:
+        layers = [layer for layer in self.hidden if isinstance(layer, nn.Linear)]
+        assert len(layers) == len(self.hidden)
+        return layers
 
     def _check_workspace(self, workspace: Sequence[th.Tensor], rows: int, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         if th.is_grad_enabled():
@@ -374,22 +379,21 @@ class CAIModel(nn.Module):
         the first layer takes ``2W, 2b``, every further hidden layer ``4W, 2(b − W 1)`` and the heads ``2W, b − W 1``
         (torch's vectorised ``sigmoid`` is about 3× faster than its ``tanh`` on AVX2 CPUs; docs/performance.md).
         """
-        first = self.hidden[0]
-        heads = (self.mean_head, self.var_head)
-        assert isinstance(first, nn.Linear) and all(isinstance(layer, nn.Linear) for layer in self.hidden)
+        first, *rest = self._hidden_linears()
         sigmoid_form = self._tanh_as_sigmoid
-        weight, bias = first.weight, first.bias
+        weight: th.Tensor = first.weight
+        bias: th.Tensor = first.bias
         if sigmoid_form:
             weight, bias = 2.0 * weight, 2.0 * bias
         # The action part is transposed once here: a strided (A, H) operand is slower.
         layers: list[tuple[th.Tensor, ...]] = [(weight[:, : self.obs_dim], weight[:, self.obs_dim :].t().contiguous(), bias)]
-        for layer in self.hidden[1:]:
+        for layer in rest:
             weight, bias = layer.weight, layer.bias
             if sigmoid_form:
                 weight, bias = 4.0 * weight, 2.0 * (bias - weight.sum(dim=1))
             layers.append((weight, bias))
-        head_weight = th.cat([head.weight for head in heads])
-        head_bias = th.cat([head.bias for head in heads])
+        head_weight = th.cat([self.mean_head.weight, self.var_head.weight])
+        head_bias = th.cat([self.mean_head.bias, self.var_head.bias])
         if sigmoid_form:
             head_weight, head_bias = 2.0 * head_weight, head_bias - head_weight.sum(dim=1)
         layers.append((head_weight, head_bias))
