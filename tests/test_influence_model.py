@@ -208,6 +208,33 @@ def test_workspace_gives_the_same_outputs_and_is_reused(activation: str) -> None
     th.testing.assert_close(got[0].reshape(60, 3), flat_mean.detach(), rtol=1e-5, atol=1e-5)
 
 
+def test_weights_cached_computes_the_batched_query_weights_once() -> None:
+    model = big_pre_activation_model()
+    obs, _ = make_inputs(5)
+    actions = th.rand(5, 4, 4) * 2 - 1
+    with th.no_grad():
+        expected = model.forward_expanded(obs, actions)
+        with model.weights_cached():
+            assert model._eval_layers_cache is None
+            first = model.forward_expanded(obs, actions)
+            layers = model._eval_layers_cache
+            assert layers is not None
+            with model.spectral_norm_cached():  # nested (the old name): the same cache
+                model.forward_expanded(obs, actions)
+            assert model._eval_layers_cache is layers
+            second = model.forward_expanded(obs, actions)
+            assert model._eval_layers_cache is layers
+        assert model._eval_layers_cache is None  # dropped with the outermost context
+    for got in (first, second):
+        for a, b in zip(got, expected, strict=True):
+            assert th.equal(a, b)
+    with model.weights_cached():  # with autograd on, nothing is cached (the graph must reach the parameters)
+        mean, _ = model.forward_expanded(obs, actions)
+        assert model._eval_layers_cache is None
+        mean.sum().backward()
+    assert model.mean_head.weight.grad is not None and float(model.mean_head.weight.grad.abs().sum()) > 0
+
+
 def test_workspace_errors() -> None:
     model = CAIModel(25, 4, 3, hidden_sizes=(32,)).eval()
     obs, _ = make_inputs(4)

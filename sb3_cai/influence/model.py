@@ -3,7 +3,8 @@
 import importlib
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
 from functools import partial
 from typing import Any
 
@@ -183,6 +184,9 @@ class CAIModel(nn.Module):
             in_dim = width
         self.mean_head = self._make_linear(in_dim, target_dim, False)
         self.var_head = self._make_linear(in_dim, target_dim, spectral_norm_variance)
+        # See weights_cached(): the batched query's derived weights, kept while a caching context is open.
+        self._weights_cache_depth = 0
+        self._eval_layers_cache: list[tuple[th.Tensor, ...]] | None = None
 
     @staticmethod
     def _make_linear(in_features: int, out_features: int, use_spectral_norm: bool) -> nn.Linear:
@@ -299,7 +303,7 @@ class CAIModel(nn.Module):
         buffers = None if workspace is None else self._check_workspace(workspace, rows, obs)
         if self.input_norm is not None:
             obs, actions = self._normalize_split(obs, actions)
-        (obs_weight, action_weight, first_bias), *hidden, (head_weight, head_bias) = self._eval_layers()
+        (obs_weight, action_weight, first_bias), *hidden, (head_weight, head_bias) = self._cached_eval_layers()
         # W [s; a] + b = (W_s s + b) + W_a a: the observation part is shared by the K actions.
         obs_part = F.linear(obs, obs_weight, first_bias)  # (N, H)
         flat_actions = actions.reshape(rows, self.action_dim)
@@ -369,6 +373,15 @@ class CAIModel(nn.Module):
         :meth:`_eval_layers`)."""
         return all(type(activation) is nn.Tanh for activation in self.activations)
 
+    def _cached_eval_layers(self) -> list[tuple[th.Tensor, ...]]:
+        """:meth:`_eval_layers`, computed once per :meth:`weights_cached` context when autograd is off."""
+        if self._weights_cache_depth == 0 or th.is_grad_enabled():
+            return self._eval_layers()
+        layers = self._eval_layers_cache
+        if layers is None:  # several scoring threads may get here at once: each computes the same weights
+            layers = self._eval_layers_cache = self._eval_layers()
+        return layers
+
     def _eval_layers(self) -> list[tuple[th.Tensor, ...]]:
         """
         The weights of the eval-mode batched query: ``(W_s, W_a^T, b)`` of the first layer split into its observation
@@ -410,10 +423,25 @@ class CAIModel(nn.Module):
         actions = actions * scale[self.obs_dim :] + shift[self.obs_dim :]
         return obs, actions
 
-    def spectral_norm_cached(self) -> Any:
+    @contextmanager
+    def weights_cached(self) -> Iterator[None]:
         """
-        Context manager that computes each spectrally normalised weight once instead of at every forward call.
+        Context manager that computes the weights derived from the parameters once instead of at every forward call:
+        each spectrally normalised weight (``torch.nn.utils.parametrize.cached``) and, without autograd, the weights of
+        the eval-mode batched query of :meth:`forward_expanded` (split first layer, sigmoid form, stacked heads).
 
-        Use it around many forward passes without a parameter update in between (scoring a whole buffer).
+        Use it around many forward passes without a parameter update in between (scoring a whole buffer); the
+        parameters must not change inside it. Contexts may be nested; the cache is dropped when the outermost exits.
         """
-        return parametrize.cached()
+        with parametrize.cached():
+            self._weights_cache_depth += 1
+            try:
+                yield
+            finally:
+                self._weights_cache_depth -= 1
+                if self._weights_cache_depth == 0:
+                    self._eval_layers_cache = None
+
+    def spectral_norm_cached(self) -> AbstractContextManager[None]:
+        """The same as :meth:`weights_cached` (its earlier name, kept for compatibility)."""
+        return self.weights_cached()

@@ -243,7 +243,8 @@ class CAIScorer:
                 return result.cpu().numpy()
 
         n_threads = min(self.n_threads, len(bounds))
-        with module_mode(self.model, False), parametrize.cached():
+        weights_cached = self.model.weights_cached() if isinstance(self.model, CAIModel) else parametrize.cached()
+        with module_mode(self.model, False), weights_cached:
             if n_threads <= 1:
                 for start, stop in bounds:
                     out[start:stop] = evaluate(*inputs(start, stop))
