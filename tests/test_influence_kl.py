@@ -173,6 +173,26 @@ def test_extreme_variances_stay_finite_and_bounded(dtype: th.dtype) -> None:
     assert float(kl_to_mixture(mean, var).max()) > bound - 1e-3
 
 
+@pytest.mark.parametrize("d", [1, 3, 10, 64, 65])
+@pytest.mark.parametrize("dtype", [th.float32, th.float64])
+def test_no_grad_path_matches_the_log_space_path(d: int, dtype: th.dtype) -> None:
+    # Without autograd the bounds come from unshifted sums of exponentials and a product of variance ratios instead of
+    # one log per pair and dimension (up to D = 64; D = 65 takes the log-space path). Both must agree, also for
+    # variances from 1e-8 to 1e3 and means far apart; the autograd path is the log-space (logsumexp) formula.
+    gen = th.Generator().manual_seed(d)
+    mean = th.randn(40, 16, d, generator=gen, dtype=th.float64) * th.logspace(-4, 3, 40, dtype=th.float64)[:, None, None]
+    var = 10.0 ** (th.rand(40, 16, d, generator=gen, dtype=th.float64) * 11 - 8)
+    mean, var = mean.to(dtype), var.to(dtype)
+    tolerance = {"rtol": 1e-10, "atol": 1e-10} if dtype == th.float64 else {"rtol": 1e-4, "atol": 2e-5}
+    for approx in ("var_prod", "upper", "lower"):
+        fast = kl_to_mixture(mean, var, approx)  # type: ignore[arg-type]
+        reference = kl_to_mixture(mean.requires_grad_(True), var, approx).detach()  # type: ignore[arg-type]
+        mean = mean.detach()
+        assert th.isfinite(fast).all() and (fast >= 0).all()
+        th.testing.assert_close(fast, reference, **tolerance)  # type: ignore[arg-type]
+    assert float(kl_to_mixture(mean, var).max()) > 1.0  # the rows span near-identical to well-separated mixtures
+
+
 def test_cai_is_mean_over_components_and_differentiable() -> None:
     mean, var = random_gaussians(5, 8, 2, seed=6)
     mean.requires_grad_(True)

@@ -130,7 +130,9 @@ def kl_upper_bound(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K), in ``[0, log K]``.
     """
-    return _upper_from_kl(pairwise_kl(mean, var))
+    if _needs_grad(mean, var) or mean.shape[-1] > _MAX_DIMS_WITHOUT_LOGS:
+        return _upper_from_kl(pairwise_kl(mean, var))
+    return _bounds_no_grad(mean, var, want_upper=True, want_lower=False)[0]
 
 
 def kl_lower_bound(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
@@ -141,7 +143,9 @@ def kl_lower_bound(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K), in ``[0, log K + (D/2)(log 2 − 1)]``.
     """
-    return _lower_from_log_overlap(var, pairwise_log_overlap(mean, var))
+    if _needs_grad(mean, var) or mean.shape[-1] > _MAX_DIMS_WITHOUT_LOGS:
+        return _lower_from_log_overlap(var, pairwise_log_overlap(mean, var))
+    return _bounds_no_grad(mean, var, want_upper=False, want_lower=True)[1]
 
 
 def _needs_grad(*tensors: th.Tensor) -> bool:
@@ -183,6 +187,56 @@ def _pairwise_sums_no_grad(mean: th.Tensor, var: th.Tensor, want_kl: bool, want_
     return kl, log_overlap
 
 
+# Up to this many dimensions the bounds are computed from sums of exponentials without a shift (see _bounds_no_grad).
+_MAX_DIMS_WITHOUT_LOGS = 64
+
+
+def _bounds_no_grad(mean: th.Tensor, var: th.Tensor, want_upper: bool, want_lower: bool) -> tuple[th.Tensor, th.Tensor]:
+    """
+    ``U_k`` and ``L_k`` without autograd and without a logarithm per pair and dimension, for ``D <= 64``.
+
+    Both sums of exponentials have a known largest scale, so they need no max-shift:
+
+    - ``U_k = log K − log Σ_m exp(−KL_km)``: ``KL_km >= 0`` with ``KL_kk = 0`` exactly, so every term is ``<= 1`` and
+      the sum is ``>= 1``.
+    - ``L_k = log K − log Σ_m exp(H_k + log Z_km)`` with ``H_k + log Z_km = D/2 + ½ log Π_d v_kd / (v_kd + v_md) −
+      ½ Σ_d (μ_kd − μ_md)² / (v_kd + v_md)``, so each term is ``e^{D/2} sqrt(Π_d r_kmd) e^{−quad/2}`` with every
+      ``r ∈ (0, 1)``: no term overflows, the diagonal term is ``e^{D/2} 2^{−D/2}`` (no underflow for ``D <= 64``), and a
+      term that underflows is negligible next to it.
+
+    :return: ``(upper, lower)``, each (N, K); an unrequested one is an empty tensor.
+    """
+    n_rows, n_comp, n_dims = mean.shape
+    mean_d, var_d = mean.permute(2, 0, 1).contiguous(), var.permute(2, 0, 1).contiguous()  # (D, N, K)
+    ratio_sum = mean.new_zeros((n_rows, n_comp, n_comp)) if want_upper else mean.new_empty(0)
+    quad = mean.new_zeros((n_rows, n_comp, n_comp)) if want_lower else mean.new_empty(0)
+    share = mean.new_ones((n_rows, n_comp, n_comp)) if want_lower else mean.new_empty(0)
+    sq = mean.new_empty((n_rows, n_comp, n_comp))
+    var_sum = mean.new_empty((n_rows, n_comp, n_comp)) if want_lower else mean.new_empty(0)
+    for d in range(n_dims):  # D is the (small) target size, never N or K
+        mu, v = mean_d[d], var_d[d]
+        th.sub(mu.unsqueeze(2), mu.unsqueeze(1), out=sq)
+        sq.mul_(sq)
+        if want_lower:
+            th.add(v.unsqueeze(2), v.unsqueeze(1), out=var_sum)
+            quad.addcdiv_(sq, var_sum)
+            share.mul_(v.unsqueeze(2)).div_(var_sum)  # Π_d v_kd / (v_kd + v_md), each factor in (0, 1)
+        if want_upper:
+            # (v_k + (μ_k − μ_m)²) / v_m, exactly 1 for identical components
+            ratio_sum.addcdiv_(sq.add_(v.unsqueeze(2)), v.unsqueeze(1))
+    log_k = math.log(n_comp)
+    upper = mean.new_empty(0)
+    if want_upper:
+        log_det = th.log(var).sum(dim=-1)  # (N, K)
+        neg_kl = ratio_sum.sub_(n_dims).add_(log_det.unsqueeze(1) - log_det.unsqueeze(2)).mul_(-0.5)
+        upper = neg_kl.exp_().sum(dim=-1).log_().neg_().add_(log_k).clamp_min_(0.0)
+    lower = mean.new_empty(0)
+    if want_lower:
+        terms = quad.mul_(-0.5).exp_().mul_(share.sqrt_())
+        lower = terms.sum(dim=-1).log_().neg_().add_(log_k - 0.5 * n_dims).clamp_min_(0.0)
+    return upper, lower
+
+
 def kl_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     """
     The default estimate ``½(U_k + L_k)``; computes the squared mean differences once for both bounds.
@@ -194,8 +248,11 @@ def kl_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     if _needs_grad(mean, var):
         sq_diff = _squared_differences(mean)
         kl, log_overlap = _pairwise_kl(var, sq_diff), _pairwise_log_overlap(var, sq_diff)
-    else:
+    elif mean.shape[-1] > _MAX_DIMS_WITHOUT_LOGS:
         kl, log_overlap = _pairwise_sums_no_grad(mean, var, want_kl=True, want_overlap=True)
+    else:
+        upper, lower = _bounds_no_grad(mean, var, want_upper=True, want_lower=True)
+        return upper.add_(lower).mul_(0.5)
     return 0.5 * (_upper_from_kl(kl) + _lower_from_log_overlap(var, log_overlap))
 
 
