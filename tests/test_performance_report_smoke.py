@@ -20,7 +20,9 @@ def test_performance_report_smoke(tmp_path: Path) -> None:
     # Every table row carries measured numbers, and the page states the machine and the commands.
     assert re.search(r"\| 1 \| 25 \| [\d,]+ \| [\d,]+ \(\d+\) \| [\d.]+% \|", text)
     assert "FetchPush-v4" in text and "| her |" in text and "| cai |" in text
-    assert "python benchmarks/bench_labels.py --smoke" in text and "Machine:" in text
+    assert "python benchmarks/bench_labels.py --smoke" in text
+    for script in ("bench_scoring.py", "bench_labels.py", "bench_overhead.py"):  # each run line names its machine
+        assert re.search(rf"python benchmarks/{script} --smoke` — .*; .+, \d+ logical CPUs, .+; Python 3", text), script
     stored = json.loads((tmp_path / "json" / "labels.json").read_text())
     assert stored["results"]["FetchPush-v4"]["label_cpu_mean_ms"] > 0
     # --render-only rebuilds the same page from the stored JSON.
