@@ -390,7 +390,7 @@ class CAIModel(nn.Module):
         A Tanh network is rewritten in its sigmoid form, which computes the same function (up to rounding) with a
         cheaper activation: ``tanh(z) = 2 σ(2z) − 1``, so with ``g = σ(2z)`` in place of each hidden output ``h = 2g − 1``
         the first layer takes ``2W, 2b``, every further hidden layer ``4W, 2(b − W 1)`` and the heads ``2W, b − W 1``
-        (torch's vectorised ``sigmoid`` is about 3× faster than its ``tanh`` on AVX2 CPUs; docs/performance.md).
+        (torch's vectorised ``sigmoid`` was 3.5× faster than its ``tanh`` on an AVX2 AMD EPYC; docs/performance.md).
         """
         first, *rest = self._hidden_linears()
         sigmoid_form = self._tanh_as_sigmoid
