@@ -1,7 +1,9 @@
 """The scorer: exact values on models with known mutual information, determinism, chunking, modes and bad input."""
 
+import copy
 import itertools
 import math
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -193,6 +195,17 @@ def test_activation_buffers_are_pooled_and_reused() -> None:
     np.testing.assert_allclose(
         CAIScorer(model, space, n_threads=1).action_scores(obs, candidates), first, rtol=1e-5, atol=1e-7
     )
+    # Deep copies (and pickles, where the model pickles: torch does not pickle spectral-norm parametrizations) drop
+    # the pool, which is scratch space, and keep the generator's position.
+    clone = copy.deepcopy(scorer)
+    assert clone._workspaces.empty()
+    np.testing.assert_array_equal(clone.action_scores(obs, candidates), first)
+    np.testing.assert_array_equal(clone.sample_actions(3), copy.deepcopy(scorer).sample_actions(3))
+    plain = CAIScorer(LinearGaussian(1.0, 0.5), BOX1, seed=2)
+    plain._workspaces.put(model.new_workspace(1))
+    unpickled = pickle.loads(pickle.dumps(plain))
+    assert unpickled._workspaces.empty()
+    np.testing.assert_array_equal(unpickled(np.zeros((5, 1))), plain(np.zeros((5, 1))))
     # More candidates per state than the buffers were sized for: they are replaced by larger ones.
     contributions = scorer.action_scores(obs[:4], np.random.default_rng(0).uniform(-1, 1, (4, 40, 4)))
     assert contributions.shape == (4, 40)

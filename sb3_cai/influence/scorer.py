@@ -128,6 +128,16 @@ class CAIScorer:
         # call (see CAIModel.forward_expanded's workspace): a few MiB that spare thousands of page faults per chunk.
         self._workspaces: queue.SimpleQueue[tuple[th.Tensor, th.Tensor]] = queue.SimpleQueue()
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle without the pooled activation buffers (a queue; they are scratch space, rebuilt on demand)."""
+        state = dict(self.__dict__)
+        del state["_workspaces"]
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._workspaces = queue.SimpleQueue()
+
     @property
     def rng(self) -> np.random.Generator:
         """The scorer's own generator of candidate actions (checkpoints save its state)."""
