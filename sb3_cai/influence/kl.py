@@ -152,20 +152,29 @@ def _needs_grad(*tensors: th.Tensor) -> bool:
     return th.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
-def _pairwise_sums_no_grad(mean: th.Tensor, var: th.Tensor, want_kl: bool, want_overlap: bool) -> tuple[th.Tensor, th.Tensor]:
+def _accumulate_pairwise(
+    mean: th.Tensor, var: th.Tensor, want_ratio: bool, want_overlap: bool, variance_share: bool
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """
-    The (N, K, K) pairwise terms without autograd, one dimension at a time with in-place updates: no (N, K, K, D)
-    temporaries and no reductions over the short last axis, which are what makes the broadcast form slow.
+    The (N, K, K) pairwise sums over the D dimensions without autograd, one dimension at a time with in-place updates:
+    no (N, K, K, D) temporaries and no reductions over the short last axis, which are what makes the broadcast form slow.
 
-    :return: ``(kl, log_overlap)``; an unrequested one is an empty tensor.
+    :param want_ratio: Accumulate ``Σ_d (v_kd + (μ_kd − μ_md)²) / v_md``.
+    :param want_overlap: Accumulate ``quad = Σ_d (μ_kd − μ_md)² / (v_kd + v_md)`` and a variance term.
+    :param variance_share: The variance term is ``Π_d v_kd / (v_kd + v_md)`` (each factor in (0, 1), no log) instead
+        of ``Σ_d log(v_kd + v_md)``.
+    :return: ``(ratio_sum, quad, variance_term)``; unrequested ones are empty tensors.
     """
     n_rows, n_comp, n_dims = mean.shape
     mean_d, var_d = mean.permute(2, 0, 1).contiguous(), var.permute(2, 0, 1).contiguous()  # (D, N, K)
-    ratio_sum = mean.new_zeros((n_rows, n_comp, n_comp)) if want_kl else mean.new_empty(0)
-    quad = mean.new_zeros((n_rows, n_comp, n_comp)) if want_overlap else mean.new_empty(0)
-    log_var_sums = mean.new_zeros((n_rows, n_comp, n_comp)) if want_overlap else mean.new_empty(0)
-    sq = mean.new_empty((n_rows, n_comp, n_comp))
-    var_sum = mean.new_empty((n_rows, n_comp, n_comp)) if want_overlap else mean.new_empty(0)
+    shape = (n_rows, n_comp, n_comp)
+    ratio_sum = mean.new_zeros(shape) if want_ratio else mean.new_empty(0)
+    quad = mean.new_zeros(shape) if want_overlap else mean.new_empty(0)
+    variance_term = mean.new_empty(0)
+    if want_overlap:
+        variance_term = mean.new_ones(shape) if variance_share else mean.new_zeros(shape)
+    sq = mean.new_empty(shape)
+    var_sum = mean.new_empty(shape) if want_overlap else mean.new_empty(0)
     for d in range(n_dims):  # D is the (small) target size, never N or K
         mu, v = mean_d[d], var_d[d]
         th.sub(mu.unsqueeze(2), mu.unsqueeze(1), out=sq)
@@ -173,10 +182,24 @@ def _pairwise_sums_no_grad(mean: th.Tensor, var: th.Tensor, want_kl: bool, want_
         if want_overlap:
             th.add(v.unsqueeze(2), v.unsqueeze(1), out=var_sum)
             quad.addcdiv_(sq, var_sum)
-            log_var_sums.add_(var_sum.log_())
-        if want_kl:
+            if variance_share:
+                variance_term.mul_(v.unsqueeze(2)).div_(var_sum)
+            else:
+                variance_term.add_(var_sum.log_())
+        if want_ratio:
             # (v_k + (μ_k − μ_m)²) / v_m, exactly 1 for identical components
             ratio_sum.addcdiv_(sq.add_(v.unsqueeze(2)), v.unsqueeze(1))
+    return ratio_sum, quad, variance_term
+
+
+def _pairwise_sums_no_grad(mean: th.Tensor, var: th.Tensor, want_kl: bool, want_overlap: bool) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The (N, K, K) pairwise KL and log overlaps without autograd (see :func:`_accumulate_pairwise`).
+
+    :return: ``(kl, log_overlap)``; an unrequested one is an empty tensor.
+    """
+    n_dims = mean.shape[-1]
+    ratio_sum, quad, log_var_sums = _accumulate_pairwise(mean, var, want_kl, want_overlap, variance_share=False)
     kl = mean.new_empty(0)
     if want_kl:
         log_var = th.log(var).sum(dim=-1)
@@ -206,24 +229,8 @@ def _bounds_no_grad(mean: th.Tensor, var: th.Tensor, want_upper: bool, want_lowe
 
     :return: ``(upper, lower)``, each (N, K); an unrequested one is an empty tensor.
     """
-    n_rows, n_comp, n_dims = mean.shape
-    mean_d, var_d = mean.permute(2, 0, 1).contiguous(), var.permute(2, 0, 1).contiguous()  # (D, N, K)
-    ratio_sum = mean.new_zeros((n_rows, n_comp, n_comp)) if want_upper else mean.new_empty(0)
-    quad = mean.new_zeros((n_rows, n_comp, n_comp)) if want_lower else mean.new_empty(0)
-    share = mean.new_ones((n_rows, n_comp, n_comp)) if want_lower else mean.new_empty(0)
-    sq = mean.new_empty((n_rows, n_comp, n_comp))
-    var_sum = mean.new_empty((n_rows, n_comp, n_comp)) if want_lower else mean.new_empty(0)
-    for d in range(n_dims):  # D is the (small) target size, never N or K
-        mu, v = mean_d[d], var_d[d]
-        th.sub(mu.unsqueeze(2), mu.unsqueeze(1), out=sq)
-        sq.mul_(sq)
-        if want_lower:
-            th.add(v.unsqueeze(2), v.unsqueeze(1), out=var_sum)
-            quad.addcdiv_(sq, var_sum)
-            share.mul_(v.unsqueeze(2)).div_(var_sum)  # Π_d v_kd / (v_kd + v_md), each factor in (0, 1)
-        if want_upper:
-            # (v_k + (μ_k − μ_m)²) / v_m, exactly 1 for identical components
-            ratio_sum.addcdiv_(sq.add_(v.unsqueeze(2)), v.unsqueeze(1))
+    n_comp, n_dims = mean.shape[1:]
+    ratio_sum, quad, share = _accumulate_pairwise(mean, var, want_upper, want_lower, variance_share=True)
     log_k = math.log(n_comp)
     upper = mean.new_empty(0)
     if want_upper:
