@@ -31,17 +31,32 @@ from sb3_cai.influence import CAIModel, CAIScorer
 from sb3_cai.influence.utils import single_torch_thread_pool
 
 
-def interleaved_medians(workloads: Sequence[Callable[[], object]], repeats: int) -> list[float]:
-    """Median wall-clock seconds of each workload, alternating them so that all see the same machine load."""
+def minor_page_faults() -> int:
+    """Minor page faults of this process so far (0 where ``resource`` is not available)."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return 0
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
+
+
+def interleaved_medians(workloads: Sequence[Callable[[], object]], repeats: int) -> tuple[list[float], list[float]]:
+    """
+    Median wall-clock seconds of each workload, alternating them so that all see the same machine load, and the
+    median number of minor page faults per call (fresh multi-MiB tensors can cost thousands; docs/performance.md).
+    """
     for fn in workloads:  # warm-up (allocator, thread pool, kernels)
         fn()
     times: list[list[float]] = [[] for _ in workloads]
+    faults: list[list[int]] = [[] for _ in workloads]
     for _ in range(repeats):
-        for fn, bucket in zip(workloads, times, strict=True):
+        for fn, bucket, fault_bucket in zip(workloads, times, faults, strict=True):
+            first_fault = minor_page_faults()
             start = time.perf_counter()
             fn()
             bucket.append(time.perf_counter() - start)
-    return [statistics.median(bucket) for bucket in times]
+            fault_bucket.append(minor_page_faults() - first_fault)
+    return [statistics.median(bucket) for bucket in times], [float(statistics.median(bucket)) for bucket in faults]
 
 
 def make_model(obs_dim: int, action_dim: int, target_dim: int, hidden: tuple[int, ...]) -> CAIModel:
@@ -111,7 +126,9 @@ def bench_one(obs_dim: int, args: argparse.Namespace) -> dict[str, float]:
         intra_op = CAIScorer(model, space, n_actions=args.n_actions, seed=0, chunk_size=args.chunk_size, n_threads=1)
         workloads["scorer_intra_op"] = lambda: intra_op(obs)
         workloads["matmul_chunk_threads"] = matmul_workload(model, args.n_states, chunk, args.n_actions, threads)
-    seconds = dict(zip(workloads, interleaved_medians(list(workloads.values()), args.repeats), strict=True))
+    medians, fault_medians = interleaved_medians(list(workloads.values()), args.repeats)
+    seconds = dict(zip(workloads, medians, strict=True))
+    faults = dict(zip(workloads, fault_medians, strict=True))
     rates = {name: args.n_states / value for name, value in seconds.items()}
     matmul_rate = max(rates["matmul"], rates.get("matmul_chunk_threads", 0.0))
     score_rate = rates["scorer"]
@@ -122,6 +139,8 @@ def bench_one(obs_dim: int, args: argparse.Namespace) -> dict[str, float]:
         f"achieved/matmul {score_rate / matmul_rate:6.1%}  "
         f"500k transitions ≈ {500_000 / score_rate:.1f} s (from the rate)"
     )
+    n_chunks = -(-args.n_states // chunk)
+    print("    minor page faults per chunk: " + ", ".join(f"{name} {count / n_chunks:.0f}" for name, count in faults.items()))
     if threads > 1:
         print(
             f"    chunk threads: scorer {rates['scorer']:.0f}, matmul {rates['matmul_chunk_threads']:.0f} states/s;  "
@@ -136,6 +155,7 @@ def bench_one(obs_dim: int, args: argparse.Namespace) -> dict[str, float]:
         "matmul_gflops": gflops,
         "ratio": score_rate / matmul_rate,
         "seconds_per_500k": 500_000 / score_rate,
+        "minor_page_faults_per_chunk": {name: count / n_chunks for name, count in faults.items()},
     }
     if threads > 1:
         result["scorer_intra_op_states_per_s"] = rates["scorer_intra_op"]

@@ -4,6 +4,7 @@ import copy
 import itertools
 import math
 import pickle
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -347,3 +348,4 @@ def test_benchmark_smoke() -> None:
     )
     assert result.returncode == 0, result.stderr
     assert "states/s" in result.stdout and "matmul" in result.stdout
+    assert re.search(r"minor page faults per chunk: scorer \d+, matmul \d+", result.stdout)
