@@ -3,8 +3,10 @@
 Every function here is pure and batched: the input ``mean`` and ``var`` have shape ``(N, K, D)``, where row ``n``
 holds ``K`` Gaussians ``N_k = N(mean[n, k], diag(var[n, k]))`` over ``D`` dimensions and these same ``K``
 Gaussians, with weight ``1/K`` each, form the mixture of that row (method spec §1, supplementary A.4). The code has
-no Python loop over ``N`` or ``K``, works in any floating dtype on any device and uses ``logsumexp`` for every sum
-of exponentials, so very small or very large variances do not overflow.
+no Python loop over ``N`` or ``K``, works in any floating dtype on any device, and no sum of exponentials can
+overflow or vanish for very small or very large variances: with autograd (and for D > 64) every such sum is a
+``logsumexp``; the no-autograd path, which scoring takes, sums terms whose largest scale is known in closed form
+(:func:`_bounds_no_grad`), which needs no max-shift and no logarithm per pair and dimension.
 """
 
 import math
