@@ -235,6 +235,25 @@ def test_weights_cached_computes_the_batched_query_weights_once() -> None:
     assert model.mean_head.weight.grad is not None and float(model.mean_head.weight.grad.abs().sum()) > 0
 
 
+def test_batched_query_uses_each_layers_own_activation() -> None:
+    # An activation class with parameters (PReLU) gets one instance per layer; the batched query must apply each
+    # layer's own, as forward does.
+    model = CAIModel(25, 4, 3, hidden_sizes=(16, 16, 16), activation=nn.PReLU)
+    with th.no_grad():
+        for slope, activation in zip((0.05, 0.5, -0.7), model.activations, strict=True):
+            activation.weight.fill_(slope)  # type: ignore[operator]
+    model.train()
+    model(*make_inputs(256))
+    model.eval()
+    obs, _ = make_inputs(6)
+    actions = th.rand(6, 5, 4) * 2 - 1
+    with th.no_grad():
+        mean, var = model.forward_expanded(obs, actions, workspace=model.new_workspace(30))
+        flat_mean, flat_var = model(obs.repeat_interleave(5, dim=0), actions.reshape(30, 4))
+    th.testing.assert_close(mean.reshape(30, 3), flat_mean, rtol=1e-5, atol=1e-6)
+    th.testing.assert_close(var.reshape(30, 3), flat_var, rtol=1e-5, atol=1e-6)
+
+
 def test_workspace_errors() -> None:
     model = CAIModel(25, 4, 3, hidden_sizes=(32,)).eval()
     obs, _ = make_inputs(4)

@@ -312,9 +312,14 @@ class CAIModel(nn.Module):
         else:
             x = th.mm(flat_actions, action_weight, out=buffers[0][: rows * action_weight.shape[1]].view(rows, -1))
         x.view(n_states, n_actions, -1).add_(obs_part.unsqueeze(1))
-        activate = th.Tensor.sigmoid_ if self._tanh_as_sigmoid else partial(_activate, self.activations[0])
-        x = activate(x)
-        for index, (weight, bias) in enumerate(hidden, start=1):
+        # Each layer's own activation module (a user's activation class may hold per-layer parameters).
+        activations: list[Callable[[th.Tensor], th.Tensor]] = (
+            [th.Tensor.sigmoid_] * len(self.activations)
+            if self._tanh_as_sigmoid
+            else [partial(_activate, activation) for activation in self.activations]
+        )
+        x = activations[0](x)
+        for index, ((weight, bias), activate) in enumerate(zip(hidden, activations[1:], strict=True), start=1):
             if buffers is None:
                 x = F.linear(x, weight, bias)
             else:
