@@ -87,7 +87,7 @@ def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int, 
     def run_chunks(my_rows: list[int]) -> None:
         # Layer outputs go to two preallocated buffers, as in the scorer: fresh multi-MiB outputs per product would
         # cost page faults that are not matmul work (docs/performance.md).
-        buffers = [th.empty(rows * max(widths)), th.empty(rows * max(widths))]
+        buffers = model.new_workspace(rows)
         with th.inference_mode():
             for r in my_rows:
                 x = x0[:r]

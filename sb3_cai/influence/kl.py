@@ -132,7 +132,7 @@ def kl_upper_bound(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K), in ``[0, log K]``.
     """
-    if _needs_grad(mean, var) or mean.shape[-1] > _MAX_DIMS_WITHOUT_LOGS:
+    if not _bounds_without_logs(mean, var):
         return _upper_from_kl(pairwise_kl(mean, var))
     return _bounds_no_grad(mean, var, want_upper=True, want_lower=False)[0]
 
@@ -145,7 +145,7 @@ def kl_lower_bound(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K), in ``[0, log K + (D/2)(log 2 − 1)]``.
     """
-    if _needs_grad(mean, var) or mean.shape[-1] > _MAX_DIMS_WITHOUT_LOGS:
+    if not _bounds_without_logs(mean, var):
         return _lower_from_log_overlap(var, pairwise_log_overlap(mean, var))
     return _bounds_no_grad(mean, var, want_upper=False, want_lower=True)[1]
 
@@ -216,6 +216,11 @@ def _pairwise_sums_no_grad(mean: th.Tensor, var: th.Tensor, want_kl: bool, want_
 _MAX_DIMS_WITHOUT_LOGS = 64
 
 
+def _bounds_without_logs(mean: th.Tensor, var: th.Tensor) -> bool:
+    """Whether the bounds take :func:`_bounds_no_grad` (no autograd and ``D <= 64``) rather than the log-space form."""
+    return not _needs_grad(mean, var) and mean.shape[-1] <= _MAX_DIMS_WITHOUT_LOGS
+
+
 def _bounds_no_grad(mean: th.Tensor, var: th.Tensor, want_upper: bool, want_lower: bool) -> tuple[th.Tensor, th.Tensor]:
     """
     ``U_k`` and ``L_k`` without autograd and without a logarithm per pair and dimension, for ``D <= 64``.
@@ -254,14 +259,14 @@ def kl_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     :param var: Variances of shape (N, K, D).
     :return: Tensor of shape (N, K).
     """
+    if _bounds_without_logs(mean, var):
+        upper, lower = _bounds_no_grad(mean, var, want_upper=True, want_lower=True)
+        return upper.add_(lower).mul_(0.5)
     if _needs_grad(mean, var):
         sq_diff = _squared_differences(mean)
         kl, log_overlap = _pairwise_kl(var, sq_diff), _pairwise_log_overlap(var, sq_diff)
-    elif mean.shape[-1] > _MAX_DIMS_WITHOUT_LOGS:
-        kl, log_overlap = _pairwise_sums_no_grad(mean, var, want_kl=True, want_overlap=True)
     else:
-        upper, lower = _bounds_no_grad(mean, var, want_upper=True, want_lower=True)
-        return upper.add_(lower).mul_(0.5)
+        kl, log_overlap = _pairwise_sums_no_grad(mean, var, want_kl=True, want_overlap=True)
     return 0.5 * (_upper_from_kl(kl) + _lower_from_log_overlap(var, log_overlap))
 
 

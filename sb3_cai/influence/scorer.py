@@ -304,10 +304,9 @@ class CAIScorer:
     def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""
         n_states, n_actions = actions.shape[:2]
-        forward_expanded = getattr(self.model, "forward_expanded", None)
         if isinstance(self.model, CAIModel) and self.device.type == "cpu":
             mean, var = self._forward_with_workspace(self.model, obs, actions)
-        elif callable(forward_expanded):
+        elif callable(forward_expanded := getattr(self.model, "forward_expanded", None)):
             mean, var = forward_expanded(obs, actions)
         else:
             flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(n_states * n_actions, -1)
