@@ -349,3 +349,13 @@ def test_benchmark_smoke() -> None:
     assert result.returncode == 0, result.stderr
     assert "states/s" in result.stdout and "matmul" in result.stdout
     assert re.search(r"minor page faults per chunk: scorer \d+, matmul \d+", result.stdout)
+    breakdown = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "scoring_breakdown.py"), "--smoke"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert breakdown.returncode == 0, breakdown.stderr
+    for piece in ("tanh_", "sigmoid_", "forward_expanded, workspace", "no-log form", "without the pool", "matmul workload"):
+        assert re.search(rf"{re.escape(piece)}.*\s\d+\.\d{{3}}\s+\d+\n", breakdown.stdout), piece

@@ -286,7 +286,7 @@ class CAIModel(nn.Module):
         :param actions: Actions of shape (N, K, action_dim).
         :param workspace: Optional buffers from :meth:`new_workspace` for the hidden activations (eval mode without
             autograd only). Reused across calls, they spare the allocation of several megabytes per call, which on
-            Linux also means thousands of page faults per call (docs/performance.md). The outputs never alias them.
+            Linux can also mean up to thousands of page faults per call (docs/performance.md). The outputs never alias them.
         :return: ``(mean, var)``, each of shape (N, K, target_dim).
         """
         if obs.ndim != 2 or actions.ndim != 3 or obs.shape[0] != actions.shape[0]:

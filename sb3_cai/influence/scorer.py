@@ -125,7 +125,7 @@ class CAIScorer:
         self._low = self.action_space.low.astype(np.float64)
         self._range = self.action_space.high.astype(np.float64) - self._low
         # Activation buffers of a CAIModel on the CPU, one per thread at work, reused from chunk to chunk and call to
-        # call (see CAIModel.forward_expanded's workspace): a few MiB that spare thousands of page faults per chunk.
+        # call (see CAIModel.forward_expanded's workspace): a few MiB that spare up to thousands of page faults per chunk.
         self._workspaces: queue.SimpleQueue[tuple[th.Tensor, th.Tensor]] = queue.SimpleQueue()
 
     def __getstate__(self) -> dict[str, object]:
