@@ -1,6 +1,7 @@
 """Pieces shared by several test modules (importable because pytest puts this folder on ``sys.path``)."""
 
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -21,6 +22,21 @@ def load_benchmark(name: str) -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def run_benchmark_smoke(script: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """Run ``benchmarks/<script> --smoke`` in a subprocess (from the repository root) and fail on a non-zero exit."""
+    result = subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), "--smoke"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=BENCHMARKS.parent,
+        env=env,
+        check=False,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result
 
 
 #: ``--set`` overrides that make a 1D-Slide run take seconds: CAI rounds at episodes 10, 15, 20, ... of 30 minibatches

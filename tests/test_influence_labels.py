@@ -1,10 +1,7 @@
 """Tests of the exact influence labels: exact save/restore, no effect on the trajectory, brute-force agreement."""
 
 import os
-import subprocess
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 
 import gymnasium as gym
 import gymnasium_robotics
@@ -20,11 +17,11 @@ from cai_envs.influence_labels import (
     restore,
     snapshot,
 )
+from helpers import run_benchmark_smoke
 
 gym.register_envs(gymnasium_robotics)
 
 ENV_IDS = ["FetchPickAndPlace-v4", "FetchPush-v4", "cai_envs:FetchRotTable-v0"]
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _approach_action(obs: dict[str, np.ndarray], rng: np.random.Generator) -> np.ndarray:
@@ -259,12 +256,5 @@ def test_probe_cutoff_counts_fewer_substeps_for_the_same_labels() -> None:
 
 def test_benchmark_smoke() -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    out = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "bench_labels.py"), "--smoke"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=True,
-        env=env,
-    )
+    out = run_benchmark_smoke("bench_labels.py", env=env)
     assert "ms per labelled step" in out.stdout

@@ -5,21 +5,18 @@ import itertools
 import math
 import pickle
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import run_benchmark_smoke
 from scipy.stats import norm
 from torch import nn
 
 import sb3_cai
 from sb3_cai.influence import CAIModel, CAIScorer
 
-REPO = Path(__file__).resolve().parents[1]
 BOX1 = spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
 
 
@@ -339,23 +336,9 @@ def test_bad_input_raises() -> None:
 
 
 def test_benchmark_smoke() -> None:
-    result = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "bench_scoring.py"), "--smoke"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=REPO,
-    )
-    assert result.returncode == 0, result.stderr
+    result = run_benchmark_smoke("bench_scoring.py")
     assert "states/s" in result.stdout and "matmul" in result.stdout
     assert re.search(r"minor page faults per chunk: scorer \d+, matmul \d+", result.stdout)
-    breakdown = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "scoring_breakdown.py"), "--smoke"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=REPO,
-    )
-    assert breakdown.returncode == 0, breakdown.stderr
+    breakdown = run_benchmark_smoke("scoring_breakdown.py")
     for piece in ("tanh_", "sigmoid_", "forward_expanded, workspace", "no-log form", "without the pool", "matmul workload"):
         assert re.search(rf"{re.escape(piece)}.*\s\d+\.\d{{3}}\s+\d+\n", breakdown.stdout), piece
