@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,15 +37,13 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from common import compare_priorities
 from gymnasium import spaces
 from sklearn.metrics import average_precision_score, roc_auc_score
 
 from sb3_cai.buffers import episode_cells
 from sb3_cai.influence import CAIModel, CAIModelTrainer, CAIScorer, buffer_data
 from sb3_cai.replay_diagnostics import moved_steps
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from schedule_equivalence import compare_priorities  # a sibling script, not a package
 
 #: (name, precision, fused Adam)
 VARIANTS: list[tuple[str, str, bool]] = [

@@ -29,17 +29,14 @@ import json
 import os
 import platform
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3 import DDPG, HerReplayBuffer
+from common import make_agent, make_env
+from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.noise import NormalActionNoise
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
@@ -127,64 +124,6 @@ class Timer(BaseCallback):
             self.episode_seconds.append(now - self._episode_start)
             self._episode_start = now
         return True
-
-
-def make_env(seed: int, wrap: Callable[[gym.Env], gym.Env] | None = None) -> VecNormalize:
-    """FetchPush-v4, one env, VecNormalize on observations (clip 5).
-
-    :param seed: Env seed.
-    :param wrap: Optional wrapper applied to the gymnasium env (e.g. exact influence labels).
-    """
-    import gymnasium_robotics
-
-    gym.register_envs(gymnasium_robotics)
-
-    def make() -> gym.Env:
-        env = gym.make("FetchPush-v4")
-        return wrap(env) if wrap is not None else env
-
-    venv = DummyVecEnv([make])
-    venv.seed(seed)
-    return VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=5.0)
-
-
-def make_agent(
-    env: VecNormalize,
-    buffer_class: type[HerReplayBuffer],
-    warmup_episodes: int,
-    gradient_steps: int,
-    agent_arch: tuple[int, ...],
-    seed: int,
-    episode_steps: int = 50,
-) -> DDPG:
-    """SB3 DDPG + HER with the paper's settings (Table S3, as far as SB3 has them).
-
-    :param env: The training env.
-    :param buffer_class: ``HerReplayBuffer`` or ``CAIHerReplayBuffer``.
-    :param warmup_episodes: Random episodes before the first update.
-    :param gradient_steps: Updates of 256 after every episode.
-    :param agent_arch: Hidden widths of actor and critic.
-    :param seed: Agent seed.
-    :param episode_steps: Steps per episode.
-    """
-    return DDPG(
-        "MultiInputPolicy",
-        env,
-        learning_rate=1e-3,
-        buffer_size=500_000,
-        learning_starts=warmup_episodes * episode_steps,
-        batch_size=256,
-        tau=0.05,
-        gamma=0.98,
-        train_freq=(1, "episode"),
-        gradient_steps=gradient_steps,
-        action_noise=NormalActionNoise(np.zeros(4), 0.2 * np.ones(4)),
-        replay_buffer_class=buffer_class,
-        replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
-        policy_kwargs=dict(net_arch=list(agent_arch)),
-        seed=seed,
-        device="cpu",
-    )
 
 
 def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:

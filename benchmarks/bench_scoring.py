@@ -25,19 +25,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch as th
+from common import make_model, matmul_workload, minor_page_faults
 from gymnasium import spaces
 
 from sb3_cai.influence import CAIModel, CAIScorer
-from sb3_cai.influence.utils import single_torch_thread_pool
-
-
-def minor_page_faults() -> int:
-    """Minor page faults of this process so far (0 where ``resource`` is not available)."""
-    try:
-        import resource
-    except ImportError:  # not on Windows
-        return 0
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
 
 
 def interleaved_medians(workloads: Sequence[Callable[[], object]], repeats: int) -> tuple[list[float], list[float]]:
@@ -57,54 +48,6 @@ def interleaved_medians(workloads: Sequence[Callable[[], object]], repeats: int)
             bucket.append(time.perf_counter() - start)
             fault_bucket.append(minor_page_faults() - first_fault)
     return [statistics.median(bucket) for bucket in times], [float(statistics.median(bucket)) for bucket in faults]
-
-
-def make_model(obs_dim: int, action_dim: int, target_dim: int, hidden: tuple[int, ...]) -> CAIModel:
-    model = CAIModel(obs_dim, action_dim, target_dim, hidden_sizes=hidden)
-    model.train()
-    with th.no_grad():  # realistic (non-initial) BatchNorm statistics
-        model(th.randn(4096, obs_dim) * 2 + 1, th.rand(4096, action_dim) * 2 - 1)
-    return model.eval()
-
-
-def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int, n_threads: int = 1) -> Callable[[], None]:
-    """
-    Plain ``addmm`` calls with the shapes of every linear layer of ``model`` on ``chunk × K``-row batches.
-
-    :param n_threads: 1: the calling thread (with torch's intra-op threads); more: the chunks split over this many
-        threads with one torch thread each, like the scorer's chunk threads.
-    """
-    in_dim = model.obs_dim + model.action_dim
-    widths = [int(layer.out_features) for layer in model.hidden if isinstance(layer, th.nn.Linear)]
-    shapes = list(zip([in_dim, *widths[:-1]], widths, strict=True))
-    shapes += [(widths[-1], model.target_dim)] * 2  # mean and variance heads
-    weights = [(th.randn(n_in, n_out) / n_in**0.5, th.zeros(n_out)) for n_in, n_out in shapes]
-    rows = chunk * n_actions
-    x0 = th.randn(rows, in_dim)
-    n_chunks, last = divmod(n_states, chunk)
-    chunk_rows = [rows] * n_chunks + ([last * n_actions] if last else [])
-
-    def run_chunks(my_rows: list[int]) -> None:
-        # Layer outputs go to two preallocated buffers, as in the scorer: fresh multi-MiB outputs per product would
-        # cost page faults that are not matmul work (docs/performance.md).
-        buffers = model.new_workspace(rows)
-        with th.inference_mode():
-            for r in my_rows:
-                x = x0[:r]
-                for index, ((w, b), (n_in, n_out)) in enumerate(zip(weights[:-2], shapes[:-2], strict=True)):
-                    assert x.shape[1] == n_in
-                    x = th.addmm(b, x, w, out=buffers[index % 2][: r * n_out].view(r, n_out))
-                th.addmm(weights[-2][1], x, weights[-2][0])
-                th.addmm(weights[-1][1], x, weights[-1][0])
-
-    if n_threads == 1:
-        return lambda: run_chunks(chunk_rows)
-
-    def run_threaded() -> None:
-        with single_torch_thread_pool(n_threads) as pool:
-            list(pool.map(run_chunks, [chunk_rows[i::n_threads] for i in range(n_threads)]))
-
-    return run_threaded
 
 
 def flops_per_state(model: CAIModel, n_actions: int) -> float:

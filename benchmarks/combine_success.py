@@ -20,14 +20,11 @@ Usage::
 
 import argparse
 import csv
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sample_efficiency import episodes_to_reach
+from common import episodes_to_reach
 
 Curves = dict[str, dict[int, dict[int, float]]]  # preset -> seed -> episode -> success
 

@@ -34,17 +34,14 @@ from __future__ import annotations
 import argparse
 import json
 import pickle
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import common
 import gymnasium as gym
 import numpy as np
 import torch as th
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import influence_data as idata
 
 from sb3_cai import CAIModel, CAIScorer
 from sb3_cai.config import load_yaml
@@ -71,7 +68,7 @@ def load_cai_model(run_dir: Path) -> CAIModel:
     return model.eval()
 
 
-def load_policy(run_dir: Path, noise_std: float, seed: int) -> idata.AgentPolicy:
+def load_policy(run_dir: Path, noise_std: float, seed: int) -> common.AgentPolicy:
     """The checkpointed agent of a run, on raw observations (its VecNormalize statistics), with Gaussian noise."""
     config = load_yaml(run_dir / CONFIG_FILE)
     checkpoint = run_dir / "checkpoint"
@@ -80,14 +77,14 @@ def load_policy(run_dir: Path, noise_std: float, seed: int) -> idata.AgentPolicy
     env.close()
     with open(checkpoint / "vecnormalize.pkl", "rb") as f:
         vecnorm = pickle.load(f)
-    return idata.AgentPolicy(agent, vecnorm.obs_rms, vecnorm.clip_obs, vecnorm.epsilon, noise_std, seed)
+    return common.AgentPolicy(agent, vecnorm.obs_rms, vecnorm.clip_obs, vecnorm.epsilon, noise_std, seed)
 
 
-def collect(env_id: str, policies: list[idata.Policy], n_episodes: int, seed: int) -> dict[str, np.ndarray]:
-    """Labelled episodes, episode ``i`` with ``policies[i % len(policies)]`` (see ``influence_data.rollout``)."""
-    env = idata.make_labelled_env(env_id)
+def collect(env_id: str, policies: list[common.Policy], n_episodes: int, seed: int) -> dict[str, np.ndarray]:
+    """Labelled episodes, episode ``i`` with ``policies[i % len(policies)]`` (see ``common.rollout``)."""
+    env = common.make_labelled_env(env_id)
     try:
-        return idata.rollout(env, policies, n_episodes, seed)
+        return common.rollout(env, policies, n_episodes, seed)
     finally:
         env.close()
 
@@ -349,10 +346,10 @@ def run(
     if episodes:
         if not policy_runs:
             raise ValueError("--episodes > 0 needs --policy-runs (the agents that act)")
-        policies: list[idata.Policy] = [load_policy(r, noise_std, seed + i) for i, r in enumerate(policy_runs)]
+        policies: list[common.Policy] = [load_policy(r, noise_std, seed + i) for i, r in enumerate(policy_runs)]
         parts.append(collect(env_id, policies, episodes, seed))
     if random_episodes:
-        parts.append(collect(env_id, [idata.random_policy(action_space, seed)], random_episodes, seed + 10_000))
+        parts.append(collect(env_id, [common.random_policy(action_space, seed)], random_episodes, seed + 10_000))
     if not parts:
         raise ValueError("Nothing to evaluate: --episodes and --random-episodes are both 0")
     data = {key: np.concatenate([part[key] for part in parts]) for key in ("obs", "achieved_goal", "has_influence")}

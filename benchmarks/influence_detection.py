@@ -36,11 +36,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import common
 import numpy as np
 import torch as th
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import influence_data as idata
 
 K_VALUES = (8, 16, 32, 64)
 HEADLINE_K = 64
@@ -91,7 +89,7 @@ def model_settings(env_id: str, smoke: bool = False) -> ModelSettings:
 
 def log(message: str) -> None:
     """Time-stamped, flushed progress line."""
-    idata.log(message)
+    common.log(message)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -138,7 +136,7 @@ def transitions(
 # Models
 
 
-def build_model(plan: idata.DataPlan, settings: ModelSettings, obs_dim: int, act_dim: int) -> Any:
+def build_model(plan: common.DataPlan, settings: ModelSettings, obs_dim: int, act_dim: int) -> Any:
     """A ``CAIModel`` with the Table S1 settings."""
     from sb3_cai.influence import CAIModel
 
@@ -171,7 +169,7 @@ def validation_mse(model: Any, val: dict[str, th.Tensor]) -> float:
 
 
 def train_model(
-    plan: idata.DataPlan,
+    plan: common.DataPlan,
     settings: ModelSettings,
     train: dict[str, np.ndarray],
     val: dict[str, np.ndarray],
@@ -315,10 +313,10 @@ def subset_mask(source: np.ndarray, subset: str) -> np.ndarray:
     return np.ones(len(source), bool) if subset == "all" else source == SUBSETS.index(subset) - 1
 
 
-def stage_models(args: argparse.Namespace, plan: idata.DataPlan, settings: ModelSettings) -> None:
+def stage_models(args: argparse.Namespace, plan: common.DataPlan, settings: ModelSettings) -> None:
     """Train every missing model."""
-    train_raw = idata.load_split(args.cache, plan.env_id, "train")
-    val_raw = idata.load_split(args.cache, plan.env_id, "val")
+    train_raw = common.load_split(args.cache, plan.env_id, "train")
+    val_raw = common.load_split(args.cache, plan.env_id, "val")
     # Noise scale: each observation dimension's std over the train split (the paper used 10,000 agent episodes).
     obs_std = train_raw["obs"].reshape(-1, train_raw["obs"].shape[-1]).std(axis=0)
     noisy_target = args.noise_on == "states"
@@ -359,13 +357,13 @@ def _n_scored(score_file: Path) -> int:
         return len(z["entropy"])
 
 
-def stage_eval(args: argparse.Namespace, plan: idata.DataPlan) -> None:
+def stage_eval(args: argparse.Namespace, plan: common.DataPlan) -> None:
     """Score the clean test split with every model (cached as ``<model>_scores.npz``) and write ``metrics.json``."""
     from gymnasium import spaces
 
     from sb3_cai.influence import CAIModel, CAIScorer
 
-    test = transitions(idata.load_split(args.cache, plan.env_id, "test"), plan.goal_obs_index)
+    test = transitions(common.load_split(args.cache, plan.env_id, "test"), plan.goal_obs_index)
     # The privileged "did the object move?" reference: the size of the step's achieved-goal change (needs s_{t+1}).
     displacement = np.linalg.norm(test["delta_goal"].astype(np.float64), axis=1)
     np.savez_compressed(
@@ -452,7 +450,7 @@ def _cell(rows: list[dict[str, Any]], key: str) -> str:
     return _fmt(*_agg(rows, key)[:2])
 
 
-def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> None:
+def _figures(args: argparse.Namespace, plan: common.DataPlan, select: Any) -> None:
     """``curves.png`` (ROC and PR per test subset, one line per clean model seed) and ``k_noise.png``."""
     import matplotlib
 
@@ -545,7 +543,7 @@ def _figures(args: argparse.Namespace, plan: idata.DataPlan, select: Any) -> Non
     plt.close(fig)
 
 
-def moved_split_table(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, Any]:
+def moved_split_table(args: argparse.Namespace, plan: common.DataPlan) -> dict[str, Any]:
     """ROC-AUC / AP of CAI (K = 64), predictive entropy and the displacement on the test steps in which the object
     moved by more than ``MOVED_THRESHOLD`` and on those in which it did not (mean ± std over the clean model seeds).
 
@@ -578,12 +576,12 @@ def moved_split_table(args: argparse.Namespace, plan: idata.DataPlan) -> dict[st
     return table
 
 
-def stage_report(args: argparse.Namespace, plan: idata.DataPlan) -> dict[str, Any]:
+def stage_report(args: argparse.Namespace, plan: common.DataPlan) -> dict[str, Any]:
     """Tables (``summary.md``, ``summary.json``) and figures (``curves.png``, ``k_noise.png``)."""
     out = args.out_env
     rows = json.loads((out / "metrics.json").read_text())
     summary: dict[str, Any] = {"env": plan.env_id, "headline_k": HEADLINE_K, "tables": {}}
-    summary["data"] = idata.data_summary(args.cache, plan)  # the data the models and metrics are based on
+    summary["data"] = common.data_summary(args.cache, plan)  # the data the models and metrics are based on
 
     def select(**kw: Any) -> list[dict[str, Any]]:
         return [r for r in rows if all(r[k] == v for k, v in kw.items())]
@@ -702,7 +700,7 @@ def environment_info() -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Command line; see the module docstring."""
     parser = argparse.ArgumentParser(description="CAI offline influence-detection benchmark")
-    parser.add_argument("--env", default="OneDSlide-v0", choices=idata.ENV_IDS)
+    parser.add_argument("--env", default="OneDSlide-v0", choices=common.INFLUENCE_ENV_IDS)
     parser.add_argument("--out", default=Path("results/influence"), type=Path)
     parser.add_argument("--cache", default=Path("results/cache/influence"), type=Path)
     parser.add_argument("--stages", default="data,models,eval,report")
@@ -727,7 +725,7 @@ def main(argv: list[str] | None = None) -> int:
     fetch = args.env.startswith("Fetch")
     args.seeds = args.seeds or (2 if args.smoke else 3 if fetch else 5)
     args.noise_seeds = args.seeds if args.noise_seeds is None else args.noise_seeds
-    plan = idata.make_plan(args.env, smoke=args.smoke)
+    plan = common.make_plan(args.env, smoke=args.smoke)
     settings = model_settings(args.env, smoke=args.smoke)
     if args.max_epochs:
         settings.max_epochs = args.max_epochs
@@ -738,8 +736,8 @@ def main(argv: list[str] | None = None) -> int:
     for stage in stages:
         t0 = time.time()
         if stage == "data":
-            idata.build_all(args.cache, plan)
-            (args.out_env / "data_summary.json").write_text(json.dumps(idata.data_summary(args.cache, plan), indent=1))
+            common.build_all(args.cache, plan)
+            (args.out_env / "data_summary.json").write_text(json.dumps(common.data_summary(args.cache, plan), indent=1))
             progress = [args.cache / args.env / f"agent_s{s}" / "progress.csv" for s in plan.agent_seeds()]
             for s, p in zip(plan.agent_seeds(), progress, strict=True):
                 if p.exists():

@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common import episodes_to_reach, read_scalars
 
 from sb3_cai.evaluation import read_results
 from sb3_cai.presets import env_short_id
@@ -221,39 +222,6 @@ def _claimed(lock: Path) -> Iterator[int | None]:
     finally:
         if holder is None:
             lock.unlink(missing_ok=True)
-
-
-def episodes_to_reach(rows: list[dict[str, float]], threshold: float) -> float | None:
-    """The first evaluated training episode with success ≥ ``threshold`` (``None`` if never reached).
-
-    :param rows: A run's result rows, in order.
-    :param threshold: Success rate in [0, 1].
-    """
-    for row in rows:
-        if row["success_rate"] >= threshold:
-            return row["episode"]
-    return None
-
-
-def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """
-    ``(wall_time, value)`` rows of each TensorBoard scalar over all ``tb/*`` event folders of a run (a resumed run
-    has several), in wall-clock order.
-
-    :param run_dir: The run directory.
-    :param tags: Scalar tags; a tag the run never logged (or a run without a ``tb`` folder) gives a (0, 2) array.
-    """
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    rows: dict[str, list[tuple[float, float]]] = {tag: [] for tag in tags}
-    for events in sorted((run_dir / "tb").glob("*")):
-        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
-        accumulator.Reload()
-        available = set(accumulator.Tags()["scalars"])
-        for tag in tags:
-            if tag in available:
-                rows[tag] += [(event.wall_time, event.value) for event in accumulator.Scalars(tag)]
-    return {tag: np.array(sorted(values), dtype=np.float64).reshape(-1, 2) for tag, values in rows.items()}
 
 
 def time_split(run_dir: Path) -> dict[str, float]:

@@ -29,15 +29,13 @@ Usage::
 import argparse
 import json
 import platform
-import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 from cai_envs import InfluenceLabelWrapper
-from scipy.stats import spearmanr
+from common import compare_priorities, make_agent, make_env
 from sklearn.metrics import average_precision_score, roc_auc_score
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
@@ -45,38 +43,9 @@ from stable_baselines3.common.monitor import Monitor
 from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
 from sb3_cai.callbacks import CAIModelTrainingCallback
 from sb3_cai.influence import buffer_data
-from sb3_cai.priorities import episode_priorities
 from sb3_cai.schedule import CAITrainingSchedule
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_overhead import make_agent, make_env  # a sibling script, not a package
-
 MODELS = ("full", "early", "full-seed1")
-
-
-def compare_priorities(reference: np.ndarray, other: np.ndarray, alpha: float = 1.0, top: int = 10) -> dict[str, float]:
-    """How differently two sets of episode scores prioritize the same episodes.
-
-    :param reference: Episode scores of the reference model, shape (E,).
-    :param other: Episode scores of the other model for the same episodes, shape (E,).
-    :param alpha: Rank exponent (p ∝ rank^-alpha).
-    :param top: Size of the top set whose overlap is reported.
-    :return: ``tv_distance`` (½ Σ |p − q| of the two rank distributions), ``spearman`` (of the scores) and
-        ``top_overlap`` (share of the reference's top ``top`` episodes that are also in the other's).
-    """
-    reference, other = np.asarray(reference, dtype=np.float64), np.asarray(other, dtype=np.float64)
-    if reference.shape != other.shape or reference.ndim != 1 or reference.size < 2:
-        raise ValueError(f"need two score vectors of the same length >= 2, got {reference.shape} and {other.shape}")
-    p = episode_priorities(reference, "rank", alpha)
-    q = episode_priorities(other, "rank", alpha)
-    k = min(top, reference.size)
-    top_ref = set(np.argsort(-reference, kind="stable")[:k].tolist())
-    top_other = set(np.argsort(-other, kind="stable")[:k].tolist())
-    return {
-        "tv_distance": float(0.5 * np.abs(p - q).sum()),
-        "spearman": float(spearmanr(reference, other).statistic),
-        "top_overlap": len(top_ref & top_other) / k,
-    }
 
 
 class LabelRecorder(BaseCallback):

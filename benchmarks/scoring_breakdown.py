@@ -9,7 +9,7 @@ median time and the median number of minor page faults per call of:
 - the ½(upper + lower) KL estimate in the log-space form (``_pairwise_sums_no_grad`` + ``logsumexp``) and in the
   no-log form the scorer takes (``_bounds_no_grad``);
 - whole ``CAIScorer`` calls, per chunk, with the pooled buffers and without them (``ScorerWithoutPool``);
-- the plain matmul workload of ``bench_scoring.py`` on the same chunk (the baseline).
+- the plain matmul workload of ``bench_scoring.py`` (``common.matmul_workload``) on the same chunk (the baseline).
 
 Whether fresh layer outputs page-fault depends on the allocator's state, i.e. on what else the process allocates: a
 lone ``forward_expanded`` call in this script may show none, the scorer without its pool hundreds per chunk; with the
@@ -27,7 +27,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch as th
-from bench_scoring import make_model, matmul_workload, minor_page_faults
+from common import make_model, matmul_workload, minor_page_faults
 from gymnasium import spaces
 
 from sb3_cai.influence import CAIModel, CAIScorer

@@ -18,14 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sample_efficiency import read_scalars  # a sibling script, not a package
+from common import read_scalars
 
 EPISODES_TAG = "eval/train_episodes"
 ROUND_TAGS = ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches", "cai/model_unchanged", "cai/val_nll")

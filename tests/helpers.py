@@ -1,6 +1,6 @@
 """Pieces shared by several test modules (importable because pytest puts this folder on ``sys.path``)."""
 
-import importlib.util
+import importlib
 import subprocess
 import sys
 from pathlib import Path
@@ -12,16 +12,18 @@ from gymnasium import spaces
 
 #: The repository's ``benchmarks/`` folder (scripts, not a package).
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+# The scripts import their shared helpers with ``from common import ...``, which works when a script runs as
+# ``python benchmarks/<script>.py`` because Python puts the script's folder on ``sys.path``; the same here.
+if str(BENCHMARKS) not in sys.path:
+    sys.path.insert(0, str(BENCHMARKS))
 
 
 def load_benchmark(name: str) -> ModuleType:
-    """Import ``benchmarks/<name>.py`` as module ``name`` (registered in ``sys.modules``, which dataclasses need)."""
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+    """Import ``benchmarks/<name>.py`` as module ``name`` (``common`` for the scripts' shared helpers).
+
+    :param name: The file name without ``.py``.
+    """
+    return importlib.import_module(name)
 
 
 def run_benchmark_smoke(script: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:

@@ -110,8 +110,8 @@ def test_data_stage_rejects_unknown_splits(tmp_path: Path) -> None:
     """``build_all(splits=...)`` names the split it does not know instead of building nothing."""
     from helpers import load_benchmark
 
-    idata = load_benchmark("influence_data")
-    plan = idata.make_plan("FetchRotTable-v0", smoke=True)
+    common = load_benchmark("common")
+    plan = common.make_plan("FetchRotTable-v0", smoke=True)
     assert plan.goal_obs_index == [3, 4, 5] and plan.target_scale == 50.0
     with pytest.raises(ValueError, match=r"unknown splits \['tset'\]"):
-        idata.build_all(tmp_path, plan, stages=("data",), splits=("tset",))
+        common.build_all(tmp_path, plan, stages=("data",), splits=("tset",))
