@@ -91,19 +91,19 @@ def main() -> None:
     rescore_s = median_time(lambda: cai.rescore(score_fn), 3)
 
     def rebuild() -> None:
-        cai._invalidate_cache()
+        cai._book.invalidate()
         cai.episode_priorities()
 
     rebuild_s = median_time(rebuild, 20)
 
     def full_scan() -> None:
-        cai._table_base = None
-        rebuild()
+        cai._book.invalidate(rescan=True)
+        cai.episode_priorities()
 
     full_scan_s = median_time(full_scan, 5)
 
     def sample_rebuilt() -> None:
-        cai._invalidate_cache()
+        cai._book.invalidate()
         cai.sample(args.batch_size)
 
     rows: list[tuple[str, float]] = [
@@ -111,7 +111,7 @@ def main() -> None:
     ]
     for mode in ("uniform", "rank", "proportional"):
         cai.prioritization = mode
-        cai._invalidate_cache()
+        cai._book.invalidate()
         cai.sample(args.batch_size)  # warm the cache
         rows.append(
             (f"CAIHerReplayBuffer {mode!r} (cached CDF)", median_time(lambda: cai.sample(args.batch_size), args.repeats))

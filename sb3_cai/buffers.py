@@ -3,12 +3,14 @@ CAI-prioritized Hindsight Experience Replay buffer.
 
 See ``docs/buffer.md`` for the user guide. The buffer knows scores and a score function (a plain callable on
 numpy arrays), never a torch model: the influence core computes scores, the training callback attaches the
-scorer with :meth:`CAIHerReplayBuffer.set_score_fn` and calls :meth:`CAIHerReplayBuffer.rescore`.
+scorer with :meth:`CAIHerReplayBuffer.set_score_fn` and calls :meth:`CAIHerReplayBuffer.rescore`. The score
+bookkeeping and the episode table live in :class:`sb3_cai.episodes.EpisodeScoreBook`, the priority math in
+:mod:`sb3_cai.priorities`; the class itself only overrides the upstream hooks that need them.
 """
 
 import copy
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -18,12 +20,8 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.goal_selection_strategy import GoalSelectionStrategy
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_cai.priorities import (
-    cumulative_distribution,
-    episode_priorities,
-    sample_from_cdf,
-    validate_prioritization,
-)
+from sb3_cai.episodes import EpisodeScoreBook, EpisodeTable, episode_cells
+from sb3_cai.priorities import sample_from_cdf, validate_prioritization
 
 #: A score function maps a batch of raw ``observation`` arrays, shape ``(N, *obs_shape)``, to CAI scores, shape (N,).
 ScoreFn = Callable[[np.ndarray], Any]
@@ -37,40 +35,76 @@ SCORE_INFO_KEY = "cai_score"
 _REQUIRED_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
-def episode_cells(
-    start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray, buffer_size: int
-) -> tuple[np.ndarray, np.ndarray]:
+def _is_int_at_least(value: Any, minimum: int) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= minimum)
+
+
+def _check_goal_space(observation_space: spaces.Space) -> None:
+    """Raise ``ValueError`` unless ``observation_space`` is a goal-conditioned ``spaces.Dict``."""
+    if not isinstance(observation_space, spaces.Dict):
+        raise ValueError(
+            "CAIHerReplayBuffer needs a goal-conditioned spaces.Dict observation space with keys "
+            f"{list(_REQUIRED_KEYS)}, got {observation_space!r}"
+        )
+    missing = [key for key in _REQUIRED_KEYS if key not in observation_space.spaces]
+    if missing:
+        raise ValueError(
+            f"CAIHerReplayBuffer: the Dict observation space lacks the key(s) {missing}; it needs {list(_REQUIRED_KEYS)} "
+            f"(CAI scores are computed from 'observation'), got keys {list(observation_space.spaces)}"
+        )
+
+
+def score_infos(scores: np.ndarray, stored_infos: np.ndarray | None = None) -> list[dict[str, Any]]:
     """
-    Storage ``(rows, envs)`` of every transition of the given episodes, episode after episode, in time order.
+    Info dicts that hand each sample's score to ``compute_reward`` under :data:`SCORE_INFO_KEY`.
 
-    :param start_rows: First row of each episode.
-    :param env_indices: Column (environment index) of each episode.
-    :param lengths: Number of transitions of each episode; an episode may wrap around the end of the storage.
-    :param buffer_size: Rows of the storage.
-    :return: Row and column index arrays of length ``sum(lengths)``.
+    :param scores: One score per sample
+    :param stored_infos: The samples' stored info dicts (``copy_info_dict=True``), deep-copied as upstream does
+        (``compute_reward`` may modify them) before the score is added; ``None``: fresh dicts
+    :return: One dict per sample
     """
-    lengths = np.asarray(lengths, dtype=np.int64)
-    offsets = np.arange(int(lengths.sum()), dtype=np.int64) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    rows = (np.repeat(np.asarray(start_rows, dtype=np.int64), lengths) + offsets) % buffer_size
-    return rows, np.repeat(np.asarray(env_indices, dtype=np.int64), lengths)
+    if stored_infos is None:
+        return [{SCORE_INFO_KEY: score} for score in scores.tolist()]
+    infos = list(copy.deepcopy(stored_infos))
+    for info, score in zip(infos, scores.tolist(), strict=True):
+        info[SCORE_INFO_KEY] = score
+    return infos
 
 
-class EpisodeScores(NamedTuple):
+def call_score_fn(score_fn: ScoreFn, observations: np.ndarray, batch_size: int) -> np.ndarray:
     """
-    The valid finished episodes of a :class:`CAIHerReplayBuffer`, oldest first.
+    Scores of ``observations`` from ``score_fn``, called on chunks of ``batch_size``, checked.
 
-    :param start_rows: Row (index along ``buffer_size``) of each episode's first transition
-    :param env_indices: Column (environment index) of each episode
-    :param lengths: Number of transitions of each episode (an episode may wrap around the end of the buffer)
-    :param scores: Episode score = sum of its transition scores; NaN while the episode is unscored
-    :param episode_ids: Running count of finished episodes at the time each one finished (0 = first ever)
+    :param score_fn: See :data:`ScoreFn`; may return a numpy array, a list or a torch tensor (on any device), of
+        shape (n,) or (n, 1)
+    :param observations: Raw observations, shape ``(N, *obs_shape)``
+    :param batch_size: Observations per call
+    :return: float32 scores, shape (N,); raises ``ValueError`` naming the problem (wrong shape, NaN or inf)
     """
-
-    start_rows: np.ndarray
-    env_indices: np.ndarray
-    lengths: np.ndarray
-    scores: np.ndarray
-    episode_ids: np.ndarray
+    n = observations.shape[0]
+    out = np.empty(n, dtype=np.float32)
+    for begin in range(0, n, batch_size):
+        chunk = observations[begin : begin + batch_size]
+        result = score_fn(chunk)
+        if hasattr(result, "detach"):  # a torch tensor, possibly on GPU
+            result = result.detach().cpu().numpy()
+        values = np.asarray(result, dtype=np.float64)
+        expected = chunk.shape[0]
+        if values.shape == (expected, 1):
+            values = values[:, 0]
+        if values.shape != (expected,):
+            raise ValueError(
+                f"score_fn must return one score per observation, shape ({expected},), "
+                f"for observations of shape {chunk.shape}; it returned shape {values.shape}"
+            )
+        bad = ~np.isfinite(values)
+        if bad.any():
+            raise ValueError(
+                f"score_fn returned {int(bad.sum())} non-finite score(s) (NaN or inf) out of {expected}, "
+                f"first at batch position {int(np.flatnonzero(bad)[0])}: {values[bad][0]}"
+            )
+        out[begin : begin + expected] = values
+    return out
 
 
 class CAIHerReplayBuffer(HerReplayBuffer):
@@ -80,9 +114,9 @@ class CAIHerReplayBuffer(HerReplayBuffer):
     Each stored transition (s_t, a_t, s_{t+1}) carries the score CAI(s_t), computed by a score function from the
     raw ``observation`` entry of s_t; an episode's score is the sum over its transitions. ``sample()`` draws an
     episode with probability ``p_i ∝ rank_i^-alpha`` (rank 1 = highest score), then a step uniformly inside it,
-    then hands the chosen ``(batch_indices, env_indices)`` to the unchanged upstream HER machinery
-    (``_get_real_samples``, ``_get_virtual_samples``, ``_sample_goals``), so relabeling stays exactly HER's and
-    ``train()`` of any off-policy algorithm (DDPG, TD3, SAC, TQC) is untouched.
+    then hands the chosen ``(batch_indices, env_indices)`` to upstream's ``_get_real_samples`` and
+    ``_get_virtual_samples``, so relabeling stays exactly HER's and ``train()`` of any off-policy algorithm (DDPG,
+    TD3, SAC, TQC) is untouched.
 
     When the training env exposes ``cai_bonus_enabled`` (as :class:`sb3_cai.CAIBonusWrapper` does), the buffer
     passes every sample's score to ``compute_reward`` as ``{"cai_score": score}`` in the infos, for relabeled and
@@ -139,19 +173,9 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         score_batch_size: int = 4096,
         require_scores: bool = False,
     ):
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                "CAIHerReplayBuffer needs a goal-conditioned spaces.Dict observation space with keys "
-                f"{list(_REQUIRED_KEYS)}, got {observation_space!r}"
-            )
-        missing = [key for key in _REQUIRED_KEYS if key not in observation_space.spaces]
-        if missing:
-            raise ValueError(
-                f"CAIHerReplayBuffer: the Dict observation space lacks the key(s) {missing}; it needs {list(_REQUIRED_KEYS)} "
-                f"(CAI scores are computed from 'observation'), got keys {list(observation_space.spaces)}"
-            )
+        _check_goal_space(observation_space)
         validate_prioritization(prioritization, alpha)
-        if isinstance(score_batch_size, bool) or not isinstance(score_batch_size, (int, np.integer)) or score_batch_size < 1:
+        if not _is_int_at_least(score_batch_size, 1):
             raise ValueError(f"score_batch_size must be a positive integer, got {score_batch_size!r}")
         super().__init__(
             buffer_size,
@@ -172,22 +196,13 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         self.require_scores = bool(require_scores)
         self._score_fn: ScoreFn | None = None
         self.set_score_fn(score_fn)
-
-        # Score of the transition stored in each cell (= CAI of its start state); NaN where unscored or invalid.
-        self._transition_scores = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
-        # Per finished episode, stored at its start cell: its score (sum) and its finishing order.
-        self._episode_score_at_start = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float64)
-        self._episode_id_at_start = np.full((self.buffer_size, self.n_envs), -1, dtype=np.int64)
-        self._n_finished_episodes = 0
+        self._book = EpisodeScoreBook(self.ep_start, self.ep_length)
         # Episodes finished during the current add() call, scored in one batch afterwards: (start_row, env_idx).
         self._pending_episodes: list[tuple[int, int]] = []
         self._bonus_enabled: bool | None = None  # cached answer of the env, see _env_wants_scores()
-        # Episode table: the last one built, and the episodes finished since (start_row, env_idx, id).
-        self._table_base: EpisodeScores | None = None
-        self._new_episodes: list[tuple[int, int, int]] = []
-        self._invalidate_cache()
+        self._relabeled_goals: np.ndarray | None = None  # the goals of the last _sample_goals() call
 
-    # ------------------------------------------------------------------ score function
+    # ------------------------------------------------------------------ score function and scoring
 
     @property
     def score_fn(self) -> ScoreFn | None:
@@ -206,100 +221,15 @@ class CAIHerReplayBuffer(HerReplayBuffer):
             raise TypeError(f"score_fn must be callable or None, got {type(score_fn).__name__}")
         self._score_fn = score_fn
 
-    def _call_score_fn(self, score_fn: ScoreFn, observations: np.ndarray) -> np.ndarray:
-        """Call ``score_fn`` in batches and check its output; raises ``ValueError`` naming the problem."""
-        n = observations.shape[0]
-        out = np.empty(n, dtype=np.float32)
-        for begin in range(0, n, self.score_batch_size):
-            chunk = observations[begin : begin + self.score_batch_size]
-            result = score_fn(chunk)
-            if hasattr(result, "detach"):  # a torch tensor, possibly on GPU
-                result = result.detach().cpu().numpy()
-            values = np.asarray(result, dtype=np.float64)
-            expected = chunk.shape[0]
-            if values.shape == (expected, 1):
-                values = values[:, 0]
-            if values.shape != (expected,):
-                raise ValueError(
-                    f"score_fn must return one score per observation, shape ({expected},), "
-                    f"for observations of shape {chunk.shape}; it returned shape {values.shape}"
-                )
-            bad = ~np.isfinite(values)
-            if bad.any():
-                raise ValueError(
-                    f"score_fn returned {int(bad.sum())} non-finite score(s) (NaN or inf) out of {expected}, "
-                    f"first at batch position {int(np.flatnonzero(bad)[0])}: {values[bad][0]}"
-                )
-            out[begin : begin + expected] = values
-        return out
-
-    # ------------------------------------------------------------------ storage hooks
-
-    def add(  # type: ignore[override]
-        self,
-        obs: dict[str, np.ndarray],
-        next_obs: dict[str, np.ndarray],
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        # Upstream zeroes the length of an old episode as soon as its first cell is overwritten: drop its scores
-        # with it, so that overwritten episodes leave episode_scores() and the priorities.
-        for env_idx in range(self.n_envs):
-            episode_length = self.ep_length[self.pos, env_idx]
-            if episode_length > 0:
-                episode_start = self.ep_start[self.pos, env_idx]
-                rows = np.arange(self.pos, episode_start + episode_length) % self.buffer_size
-                self._transition_scores[rows, env_idx] = np.nan
-                self._episode_score_at_start[episode_start, env_idx] = np.nan
-                self._episode_id_at_start[episode_start, env_idx] = -1
-                self._invalidate_cache()
-        self._transition_scores[self.pos] = np.nan  # the new transition is unscored until its episode finishes
-        super().add(obs, next_obs, action, reward, done, infos)
-        self._score_pending_episodes()
-
-    def _compute_episode_length(self, env_idx: int) -> None:
-        """Upstream bookkeeping of a finished episode, plus its id and (if a scorer is attached) its scores."""
-        episode_start = int(self._current_ep_start[env_idx])
-        super()._compute_episode_length(env_idx)
-        self._episode_id_at_start[episode_start, env_idx] = self._n_finished_episodes
-        self._new_episodes.append((episode_start, env_idx, self._n_finished_episodes))
-        self._n_finished_episodes += 1
-        self._episode_score_at_start[episode_start, env_idx] = np.nan
-        self._pending_episodes.append((episode_start, env_idx))
-        self._invalidate_cache()
-
-    def truncate_last_trajectory(self) -> None:
-        """Upstream truncation (called by ``load_replay_buffer``); the truncated episodes are scored if possible."""
-        super().truncate_last_trajectory()
-        self._score_pending_episodes()
-
-    def _score_pending_episodes(self) -> None:
-        """Score the episodes finished by the last ``add()`` in one call of the score function."""
-        if not self._pending_episodes:
-            return
-        pending, self._pending_episodes = self._pending_episodes, []
-        if self._score_fn is None:
-            return
-        starts = np.array([start for start, _ in pending], dtype=np.int64)
-        envs = np.array([env for _, env in pending], dtype=np.int64)
-        lengths = self.ep_length[starts, envs]
-        keep = lengths > 0
-        self._score_episodes(self._score_fn, starts[keep], envs[keep], lengths[keep])
-
-    def _score_episodes(self, score_fn: ScoreFn, starts: np.ndarray, envs: np.ndarray, lengths: np.ndarray) -> int:
+    def _score_episodes(
+        self, score_fn: ScoreFn, starts: np.ndarray, envs: np.ndarray, lengths: np.ndarray, batch_size: int
+    ) -> int:
         """Recompute the transition scores and episode sums of the given episodes; returns #transitions scored."""
         total = int(lengths.sum())
-        if total == 0:
-            return 0
-        rows, cols = episode_cells(starts, envs, lengths, self.buffer_size)
-        seg_begin = np.cumsum(lengths) - lengths
-        scores = self._call_score_fn(score_fn, self.observations["observation"][rows, cols])
-        self._transition_scores[rows, cols] = scores
-        # Sums with reduceat over each episode's own values only: equal episodes get bit-equal scores (exact ties).
-        self._episode_score_at_start[starts, envs] = np.add.reduceat(scores.astype(np.float64), seg_begin)
-        self._invalidate_cache()
+        if total > 0:
+            rows, cols = episode_cells(starts, envs, lengths, self.buffer_size)
+            scores = call_score_fn(score_fn, self.observations["observation"][rows, cols], batch_size)
+            self._book.set_scores(starts, envs, lengths, scores)
         return total
 
     def rescore(
@@ -322,100 +252,60 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         fn = score_fn if score_fn is not None else self._score_fn
         if fn is None:
             raise ValueError("rescore() needs a score function: pass score_fn or attach one with set_score_fn()")
-        if score_fn is not None and not callable(score_fn):
-            raise TypeError(f"score_fn must be callable, got {type(score_fn).__name__}")
-        if newest_episodes is not None and (
-            isinstance(newest_episodes, bool) or not isinstance(newest_episodes, (int, np.integer)) or newest_episodes < 0
-        ):
+        if not callable(fn):
+            raise TypeError(f"score_fn must be callable, got {type(fn).__name__}")
+        if newest_episodes is not None and not _is_int_at_least(newest_episodes, 0):
             raise ValueError(f"newest_episodes must be a non-negative integer or None, got {newest_episodes!r}")
-        if batch_size is not None and (
-            isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1
-        ):
+        if batch_size is not None and not _is_int_at_least(batch_size, 1):
             raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
         self._pending_episodes = []
-        episodes = self.episode_scores()
-        starts, envs, lengths = episodes.start_rows, episodes.env_indices, episodes.lengths
-        if newest_episodes is not None:
-            # episode_scores() is ordered by finishing order: the newest are last.
-            n_keep = min(int(newest_episodes), starts.shape[0])
-            first = starts.shape[0] - n_keep
-            starts, envs, lengths = starts[first:], envs[first:], lengths[first:]
-        previous_batch_size = self.score_batch_size
-        if batch_size is not None:
-            self.score_batch_size = int(batch_size)
-        try:
-            return self._score_episodes(fn, starts, envs, lengths)
-        finally:
-            self.score_batch_size = previous_batch_size
-
-    # ------------------------------------------------------------------ cached episode table and priorities
-
-    def _invalidate_cache(self) -> None:
-        """Mark the episode table and the priorities as out of date (episodes or scores changed)."""
-        self._cache: EpisodeScores | None = None
-        self._cache_priorities: np.ndarray | None = None
-        self._cache_cdf: np.ndarray | None = None
-        self._cache_n_scored = 0
-
-    def _episode_table(self) -> EpisodeScores:
-        """
-        Valid finished episodes, oldest first, rebuilt only after episodes or scores changed.
-
-        The rebuild is incremental, O(number of episodes): the last table plus the episodes finished since, each
-        re-validated by a gather (its start cell still has ``ep_length > 0`` and its id), with scores re-read from
-        the start cells. Only the first build after unpickling scans the whole storage.
-        """
-        if self._cache is not None:
-            return self._cache
-        base = self._table_base
-        if base is None:
-            rows = np.arange(self.buffer_size, dtype=np.int64)[:, None]
-            # Episode start cells: valid (ep_length > 0) and the episode starts here (holds after wrap-around too).
-            start_rows, env_indices = np.nonzero((self.ep_length > 0) & (self.ep_start == rows))
-            ids = self._episode_id_at_start[start_rows, env_indices]
-            order = np.argsort(ids, kind="stable")
-            start_rows, env_indices, ids = start_rows[order].astype(np.int64), env_indices[order].astype(np.int64), ids[order]
-        else:
-            start_rows, env_indices, ids = base.start_rows, base.env_indices, base.episode_ids
-            if self._new_episodes:
-                new = np.array(self._new_episodes, dtype=np.int64)  # (start_row, env_idx, id), in finishing order
-                start_rows = np.concatenate((start_rows, new[:, 0]))
-                env_indices = np.concatenate((env_indices, new[:, 1]))
-                ids = np.concatenate((ids, new[:, 2]))
-            # Overwritten episodes have ep_length 0 at their start; a start cell reused by a newer episode has its id.
-            valid = (self.ep_length[start_rows, env_indices] > 0) & (self._episode_id_at_start[start_rows, env_indices] == ids)
-            start_rows, env_indices, ids = start_rows[valid], env_indices[valid], ids[valid]
-        self._new_episodes = []
-        scores = self._episode_score_at_start[start_rows, env_indices]
-        table = EpisodeScores(
-            start_rows=start_rows,
-            env_indices=env_indices,
-            lengths=self.ep_length[start_rows, env_indices],
-            scores=scores,
-            episode_ids=ids,
+        table = self.episode_scores()
+        # The table is in finishing order: the newest episodes are last.
+        first = 0 if newest_episodes is None else max(table.start_rows.shape[0] - int(newest_episodes), 0)
+        return self._score_episodes(
+            fn,
+            table.start_rows[first:],
+            table.env_indices[first:],
+            table.lengths[first:],
+            self.score_batch_size if batch_size is None else int(batch_size),
         )
-        for array in table:
-            array.flags.writeable = False
-        self._cache = self._table_base = table
-        self._cache_n_scored = int(np.count_nonzero(~np.isnan(scores)))
-        self._cache_priorities = None
-        self._cache_cdf = None
-        return table
 
-    def _priorities_and_cdf(self) -> tuple[np.ndarray, np.ndarray]:
-        table = self._episode_table()
-        if self._cache_priorities is None or self._cache_cdf is None:
-            n = table.scores.shape[0]
-            if n == 0:
-                priorities = np.zeros(0, dtype=np.float64)
-            elif self._cache_n_scored == 0:
-                priorities = np.full(n, 1.0 / n)
-            else:
-                priorities = episode_priorities(table.scores, self.prioritization, self.alpha)
-            cdf = cumulative_distribution(priorities) if n > 0 else np.zeros(0, dtype=np.float64)
-            priorities.flags.writeable = False
-            self._cache_priorities, self._cache_cdf = priorities, cdf
-        return self._cache_priorities, self._cache_cdf
+    # ------------------------------------------------------------------ storage hooks
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        self._book.overwrite_row(self.pos)  # before upstream zeroes the lengths of the episodes it overwrites
+        super().add(obs, next_obs, action, reward, done, infos)
+        self._score_pending_episodes()
+
+    def _compute_episode_length(self, env_idx: int) -> None:
+        """Upstream bookkeeping of a finished episode, plus its finishing number; it is scored after ``add()``."""
+        episode_start = int(self._current_ep_start[env_idx])
+        super()._compute_episode_length(env_idx)
+        self._book.finish_episode(episode_start, env_idx)
+        self._pending_episodes.append((episode_start, env_idx))
+
+    def truncate_last_trajectory(self) -> None:
+        """Upstream truncation (called by ``load_replay_buffer``); the truncated episodes are scored if possible."""
+        super().truncate_last_trajectory()
+        self._score_pending_episodes()
+
+    def _score_pending_episodes(self) -> None:
+        """Score the episodes finished by the last ``add()`` in one call of the score function."""
+        pending, self._pending_episodes = self._pending_episodes, []
+        if not pending or self._score_fn is None:
+            return
+        starts, envs = np.array(pending, dtype=np.int64).T
+        lengths = self.ep_length[starts, envs]
+        keep = lengths > 0
+        self._score_episodes(self._score_fn, starts[keep], envs[keep], lengths[keep], self.score_batch_size)
 
     # ------------------------------------------------------------------ public read access
 
@@ -426,13 +316,13 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         ``[t, e]`` holds CAI(``observations["observation"][t, e]``), the score of the transition stored there.
         NaN where the cell is empty, belongs to an unfinished or overwritten episode, or is not scored yet.
         """
-        view = self._transition_scores.view()
+        view = self._book.transition_scores.view()
         view.flags.writeable = False
         return view
 
-    def episode_scores(self) -> EpisodeScores:
-        """Valid finished episodes (oldest first) with their scores; the arrays are read-only."""
-        return self._episode_table()
+    def episode_scores(self) -> EpisodeTable:
+        """Valid finished episodes, oldest first (finishing order), with their scores; the arrays are read-only."""
+        return self._book.table()
 
     def episode_priorities(self) -> np.ndarray:
         """
@@ -440,162 +330,93 @@ class CAIHerReplayBuffer(HerReplayBuffer):
 
         Uniform while no episode has a score, or when ``prioritization="uniform"``.
         """
-        return self._priorities_and_cdf()[0]
+        return self._book.priorities(self.prioritization, self.alpha)[0]
 
     @property
     def has_scores(self) -> bool:
         """Whether at least one valid finished episode has a score (prioritized sampling is then active)."""
-        self._episode_table()
-        return self._cache_n_scored > 0
+        return self._book.n_scored > 0
 
     @property
     def n_episodes(self) -> int:
         """Number of valid finished episodes (the ones that can be sampled)."""
-        return int(self._episode_table().start_rows.shape[0])
+        return int(self.episode_scores().start_rows.shape[0])
 
     def score_stats(self) -> dict[str, float]:
-        """
-        Summary for logging: transition-score mean/std/percentiles/max, mean episode score, the share of the
-        sampling mass held by the top 1 % of episodes (at least one) and by the top 10 episodes, and counts.
-        Score entries are NaN while nothing is scored.
-        """
-        table = self._episode_table()
-        priorities, _ = self._priorities_and_cdf()
-        valid = self._transition_scores[self.ep_length > 0]
-        valid = valid[~np.isnan(valid)].astype(np.float64)
-        stats: dict[str, float] = {
-            "n_episodes": float(table.start_rows.shape[0]),
-            "n_scored_episodes": float(self._cache_n_scored),
-            "n_scored_transitions": float(valid.shape[0]),
-        }
-        if valid.shape[0] > 0:
-            p50, p90, p99 = np.percentile(valid, [50, 90, 99])
-            stats.update(
-                score_mean=float(valid.mean()),
-                score_std=float(valid.std()),
-                score_p50=float(p50),
-                score_p90=float(p90),
-                score_p99=float(p99),
-                score_max=float(valid.max()),
-                episode_score_mean=float(np.nanmean(table.scores)),
-            )
-        else:
-            for key in ("score_mean", "score_std", "score_p50", "score_p90", "score_p99", "score_max", "episode_score_mean"):
-                stats[key] = float("nan")
-        if priorities.shape[0] > 0:
-            sorted_p = np.sort(priorities)[::-1]
-            n_top = max(1, int(np.ceil(0.01 * sorted_p.shape[0])))
-            stats["top1pct_priority_mass"] = float(sorted_p[:n_top].sum())
-            stats["top10_priority_mass"] = float(sorted_p[:10].sum())
-        else:
-            stats["top1pct_priority_mass"] = float("nan")
-            stats["top10_priority_mass"] = float("nan")
-        return stats
+        """Score and priority summary for logging, see :meth:`sb3_cai.episodes.EpisodeScoreBook.stats`."""
+        return self._book.stats(self.prioritization, self.alpha)
 
     # ------------------------------------------------------------------ sampling
 
-    def _sample_indices(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-        """Choose (batch_indices, env_indices): upstream-uniform, or episode by priority then step uniformly."""
-        if self.prioritization == "uniform" or not self.has_scores:
-            if self.require_scores and self.prioritization != "uniform":
-                raise RuntimeError(
-                    f"CAIHerReplayBuffer(prioritization={self.prioritization!r}, require_scores=True) has no CAI "
-                    "score yet: attach a score function (set_score_fn) or call rescore() before sampling"
-                )
-            # Exactly upstream HerReplayBuffer.sample(): same RNG calls, hence the same batches for the same seed.
-            is_valid = self.ep_length > 0
-            if not np.any(is_valid):
-                raise RuntimeError(
-                    "Unable to sample before the end of the first episode. We recommend choosing a value "
-                    "for learning_starts that is greater than the maximum number of timesteps in the environment."
-                )
-            valid_indices = np.flatnonzero(is_valid)
-            sampled_indices = np.random.choice(valid_indices, size=batch_size, replace=True)
-            batch_indices, env_indices = np.unravel_index(sampled_indices, is_valid.shape)
-            return batch_indices, env_indices
-        table = self._episode_table()
-        _, cdf = self._priorities_and_cdf()
-        episodes = sample_from_cdf(cdf, batch_size)
-        lengths = table.lengths[episodes]
-        offsets = np.random.randint(0, lengths)  # a step uniformly inside the episode
-        batch_indices = (table.start_rows[episodes] + offsets) % self.buffer_size
-        return batch_indices, table.env_indices[episodes]
-
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> DictReplayBufferSamples:  # type: ignore[override]
         """
-        Sample a batch: prioritized (or uniform) transitions, then upstream's deterministic split into the first
+        Sample a batch: upstream's own ``sample()`` until a score exists (or with ``prioritization="uniform"``),
+        else an episode by priority, then a step uniformly inside it, split like upstream into the first
         ``int(her_ratio * batch_size)`` relabeled samples and the remaining real ones.
 
         :param batch_size: Number of transitions
         :param env: VecNormalize to normalize observations and rewards with (as upstream)
         :return: Samples
         """
-        batch_indices, env_indices = self._sample_indices(batch_size)
+        if self.prioritization == "uniform" or not self.has_scores:
+            if self.require_scores and self.prioritization != "uniform":
+                raise RuntimeError(
+                    f"CAIHerReplayBuffer(prioritization={self.prioritization!r}, require_scores=True) has no CAI "
+                    "score yet: attach a score function (set_score_fn) or call rescore() before sampling"
+                )
+            return super().sample(batch_size, env)
+        table = self.episode_scores()
+        episodes = sample_from_cdf(self._book.priorities(self.prioritization, self.alpha)[1], batch_size)
+        offsets = np.random.randint(0, table.lengths[episodes])  # a step uniformly inside the episode
+        batch_indices = (table.start_rows[episodes] + offsets) % self.buffer_size
+        env_indices = table.env_indices[episodes]
+        # Upstream's sample() draws its indices inline; the rest of it, which follows, has no hook of its own.
         nb_virtual = int(self.her_ratio * batch_size)
-        virtual_batch_indices, real_batch_indices = np.split(batch_indices, [nb_virtual])
-        virtual_env_indices, real_env_indices = np.split(env_indices, [nb_virtual])
-
-        real_data = self._get_real_samples(real_batch_indices, real_env_indices, env)
-        virtual_data = self._get_virtual_samples(virtual_batch_indices, virtual_env_indices, env)
-
-        observations = {
-            key: th.cat((real_data.observations[key], virtual_data.observations[key])) for key in virtual_data.observations
-        }
-        next_observations = {
-            key: th.cat((real_data.next_observations[key], virtual_data.next_observations[key]))
-            for key in virtual_data.next_observations
-        }
+        real = self._get_real_samples(batch_indices[nb_virtual:], env_indices[nb_virtual:], env)
+        virtual = self._get_virtual_samples(batch_indices[:nb_virtual], env_indices[:nb_virtual], env)
         return DictReplayBufferSamples(
-            observations=observations,
-            actions=th.cat((real_data.actions, virtual_data.actions)),
-            next_observations=next_observations,
-            dones=th.cat((real_data.dones, virtual_data.dones)),
-            rewards=th.cat((real_data.rewards, virtual_data.rewards)),
+            observations=_concatenate(real.observations, virtual.observations),
+            actions=th.cat((real.actions, virtual.actions)),
+            next_observations=_concatenate(real.next_observations, virtual.next_observations),
+            dones=th.cat((real.dones, virtual.dones)),
+            rewards=th.cat((real.rewards, virtual.rewards)),
         )
 
     # ------------------------------------------------------------------ scores into compute_reward
 
     def _env_wants_scores(self) -> bool:
         """
-        Whether the training env applies a CAI bonus, i.e. exposes a truthy ``cai_bonus_enabled``.
-
-        Asked once per env through ``VecEnv.has_attr``/``get_attr`` (which use ``get_wrapper_attr``, so the attribute
-        is found beneath Monitor and other gymnasium wrappers; VecNormalize forwards both), then cached.
+        Whether the training env applies a CAI bonus, i.e. exposes a truthy ``cai_bonus_enabled``; asked once per env
+        through ``VecEnv.has_attr``/``get_attr``, which find it beneath Monitor and other wrappers, then cached.
         """
         if self.env is None:
             return False
         if self._bonus_enabled is None:
-            wants = False
-            if self.env.has_attr(BONUS_ATTR):
-                wants = bool(self.env.get_attr(BONUS_ATTR, indices=[0])[0])
-            self._bonus_enabled = wants
+            self._bonus_enabled = bool(self.env.has_attr(BONUS_ATTR) and self.env.get_attr(BONUS_ATTR, indices=[0])[0])
         return self._bonus_enabled
 
-    def _scores_for(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
-        """Current scores of the given cells as float64; unscored cells give 0 (no bonus)."""
-        scores = self._transition_scores[batch_indices, env_indices].astype(np.float64)
-        return np.nan_to_num(scores, nan=0.0)
-
-    def _score_infos(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> list[dict[str, Any]]:
-        """Info dicts for ``compute_reward``: the stored ones if ``copy_info_dict`` (copied), plus ``cai_score``."""
-        scores = self._scores_for(batch_indices, env_indices).tolist()
-        if self.copy_info_dict:
-            # Deep copy as upstream does for relabeled samples: compute_reward may modify its infos.
-            stored = copy.deepcopy(self.infos[batch_indices, env_indices])
-            for info, score in zip(stored, scores, strict=True):
-                info[SCORE_INFO_KEY] = score
-            return list(stored)
-        return [{SCORE_INFO_KEY: score} for score in scores]
-
-    def _compute_rewards(
-        self, next_achieved_goal: np.ndarray, desired_goal: np.ndarray, infos: list[dict[str, Any]]
-    ) -> np.ndarray:
-        assert self.env is not None, "CAIHerReplayBuffer needs a VecEnv to compute rewards: call set_env()"
-        rewards = self.env.env_method("compute_reward", next_achieved_goal, desired_goal, infos, indices=[0])
-        return np.asarray(rewards[0]).astype(np.float32).reshape(-1)
-
-    def _bonus_active(self, n_samples: int) -> bool:
-        return n_samples > 0 and self._env_wants_scores() and self.has_scores
+    def _rewards_with_scores(
+        self,
+        batch_indices: np.ndarray,
+        env_indices: np.ndarray,
+        desired_goal: np.ndarray | None,
+        env: VecNormalize | None,
+    ) -> th.Tensor | None:
+        """
+        With a bonus env and scores: the (normalized) rewards ``compute_reward(next achieved goal, desired_goal or the
+        stored one, infos)`` whose infos carry each sample's current score (0 where unscored); else ``None``.
+        """
+        if len(batch_indices) == 0 or not self._env_wants_scores() or not self.has_scores:
+            return None
+        if desired_goal is None:
+            desired_goal = self.observations["desired_goal"][batch_indices, env_indices]
+        scores = np.nan_to_num(self._book.transition_scores[batch_indices, env_indices].astype(np.float64), nan=0.0)
+        infos = score_infos(scores, self.infos[batch_indices, env_indices] if self.copy_info_dict else None)
+        assert self.env is not None
+        next_achieved_goal = self.next_observations["achieved_goal"][batch_indices, env_indices]
+        per_env = self.env.env_method("compute_reward", next_achieved_goal, desired_goal, infos, indices=[0])
+        rewards = np.asarray(per_env[0]).astype(np.float32).reshape(-1, 1)
+        return self.to_torch(self._normalize_reward(rewards, env))
 
     def _get_real_samples(
         self,
@@ -608,14 +429,13 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         next achieved goal and desired goal plus the current scores (stored rewards are extrinsic, from ``step()``).
         """
         data = super()._get_real_samples(batch_indices, env_indices, env)
-        if not self._bonus_active(len(batch_indices)):
-            return data
-        rewards = self._compute_rewards(
-            self.next_observations["achieved_goal"][batch_indices, env_indices],
-            self.observations["desired_goal"][batch_indices, env_indices],
-            self._score_infos(batch_indices, env_indices),
-        )
-        return data._replace(rewards=self.to_torch(self._normalize_reward(rewards.reshape(-1, 1), env)))
+        rewards = self._rewards_with_scores(batch_indices, env_indices, None, env)
+        return data if rewards is None else data._replace(rewards=rewards)
+
+    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """Upstream goal sampling (same RNG use); the goals are kept for :meth:`_get_virtual_samples`."""
+        self._relabeled_goals = super()._sample_goals(batch_indices, env_indices)
+        return self._relabeled_goals
 
     def _get_virtual_samples(
         self,
@@ -624,31 +444,14 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         env: VecNormalize | None = None,
     ) -> DictReplayBufferSamples:
         """
-        Upstream relabeled samples; with a bonus env, the infos handed to ``compute_reward`` carry ``cai_score``.
-        The RNG use (``_sample_goals``) is the same as upstream's.
+        Upstream relabeled samples; with a bonus env, their rewards are computed again for the goals upstream drew,
+        with the scores in the infos (upstream hands ``compute_reward`` infos it builds itself).
         """
-        if not self._bonus_active(len(batch_indices)):
-            return super()._get_virtual_samples(batch_indices, env_indices, env)
-        obs = {key: obs[batch_indices, env_indices, :] for key, obs in self.observations.items()}
-        next_obs = {key: obs[batch_indices, env_indices, :] for key, obs in self.next_observations.items()}
-        infos = self._score_infos(batch_indices, env_indices)
-        new_goals = self._sample_goals(batch_indices, env_indices)
-        obs["desired_goal"] = new_goals
-        next_obs["desired_goal"] = new_goals
-        # r_t depends on the achieved goal after the action, as upstream: compute_reward(next_ag, new goal).
-        rewards = self._compute_rewards(next_obs["achieved_goal"], new_goals, infos)
-        obs_ = self._normalize_obs(obs, env)
-        next_obs_ = self._normalize_obs(next_obs, env)
-        assert isinstance(obs_, dict) and isinstance(next_obs_, dict)
-        return DictReplayBufferSamples(
-            observations={key: self.to_torch(value) for key, value in obs_.items()},
-            actions=self.to_torch(self.actions[batch_indices, env_indices]),
-            next_observations={key: self.to_torch(value) for key, value in next_obs_.items()},
-            dones=self.to_torch(
-                self.dones[batch_indices, env_indices] * (1 - self.timeouts[batch_indices, env_indices])
-            ).reshape(-1, 1),
-            rewards=self.to_torch(self._normalize_reward(rewards.reshape(-1, 1), env)),
-        )
+        data = super()._get_virtual_samples(batch_indices, env_indices, env)
+        goals, self._relabeled_goals = self._relabeled_goals, None
+        assert goals is not None, "upstream _get_virtual_samples() draws its goals with _sample_goals()"
+        rewards = self._rewards_with_scores(batch_indices, env_indices, goals, env)
+        return data if rewards is None else data._replace(rewards=rewards)
 
     # ------------------------------------------------------------------ env and pickling
 
@@ -660,20 +463,21 @@ class CAIHerReplayBuffer(HerReplayBuffer):
     def __getstate__(self) -> dict[str, Any]:
         """
         State for pickling (``model.save_replay_buffer``): upstream drops ``env``; this also drops the score
-        function (a torch model or closure must not end up in the pickle) and the derived caches. Scores,
-        episode scores and finishing order are kept, so priorities are identical after loading.
+        function (a torch model or closure must not end up in the pickle). Scores, episode scores and finishing
+        numbers are kept (in the score book), so priorities are identical after loading.
         """
         state = super().__getstate__()
-        state["_score_fn"] = None
-        state["_bonus_enabled"] = None
-        state["_pending_episodes"] = []
-        state["_new_episodes"] = []
-        for key in ("_cache", "_cache_priorities", "_cache_cdf", "_table_base"):
-            state[key] = None
-        state["_cache_n_scored"] = 0
+        state.update(_score_fn=None, _bonus_enabled=None, _pending_episodes=[], _relabeled_goals=None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Restore; call ``set_env()`` (``load_replay_buffer`` does) and re-attach the score function."""
+        if "_book" not in state:
+            raise ValueError("This CAIHerReplayBuffer was pickled by a development version of sb3-cai: collect it again")
         super().__setstate__(state)
-        self._invalidate_cache()
+        self._book.attach(self.ep_start, self.ep_length)
+
+
+def _concatenate(real: dict[str, th.Tensor], virtual: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    """Observations of a batch as upstream joins them: real samples first, then relabeled ones, key by key."""
+    return {key: th.cat((real[key], virtual[key])) for key in virtual}

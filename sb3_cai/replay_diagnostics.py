@@ -15,7 +15,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from stable_baselines3 import HerReplayBuffer
 
-from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
+from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.episodes import EpisodeTable, episode_cells, scan_episodes
 
 
 class _FloatFields:
@@ -108,15 +109,9 @@ def episode_sums(values: np.ndarray, start_rows: np.ndarray, env_indices: np.nda
     return np.add.reduceat(values[rows, cols].astype(np.float64), np.cumsum(lengths) - lengths)
 
 
-def _finished_episodes(buffer: HerReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Start rows, env columns, lengths and scores (NaN: none) of the valid finished episodes of any HER buffer."""
-    if isinstance(buffer, CAIHerReplayBuffer):
-        table = buffer.episode_scores()
-        return table.start_rows, table.env_indices, table.lengths.astype(np.int64), table.scores
-    rows = np.arange(buffer.buffer_size)[:, None]
-    start_rows, env_indices = np.nonzero((buffer.ep_length > 0) & (buffer.ep_start == rows))
-    lengths = buffer.ep_length[start_rows, env_indices].astype(np.int64)
-    return start_rows, env_indices, lengths, np.full(start_rows.shape[0], np.nan)
+def _episode_table(buffer: HerReplayBuffer) -> EpisodeTable:
+    """The valid finished episodes of any HER buffer: the CAI buffer's own table (with scores), else the storage scan."""
+    return buffer.episode_scores() if isinstance(buffer, CAIHerReplayBuffer) else scan_episodes(buffer)
 
 
 def _episode_ages(buffer: HerReplayBuffer, start_rows: np.ndarray) -> np.ndarray:
@@ -145,7 +140,7 @@ def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, w
     :return: The figures, see :class:`ReplayDiagnostics`.
     """
     moved = moved_steps(buffer, moved_threshold)
-    start_rows, env_indices, lengths, scores = _finished_episodes(buffer)
+    start_rows, env_indices, lengths, scores, _ = _episode_table(buffer)
     if start_rows.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
     moved_counts = episode_sums(moved, start_rows, env_indices, lengths)
@@ -226,14 +221,14 @@ def episode_goal_rise(buffer: HerReplayBuffer, axis: int = -1) -> np.ndarray:
     :return: Float array, one value per episode (≥ 0 once the coordinate does not fall; can be negative).
     """
     _check_her_buffer(buffer)
-    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    start_rows, env_indices, lengths, _, _ = _episode_table(buffer)
     return _goal_rise(buffer, axis, start_rows, env_indices, lengths)
 
 
 def _goal_rise(
     buffer: HerReplayBuffer, axis: int, start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray
 ) -> np.ndarray:
-    """:func:`episode_goal_rise` for the given episodes (from :func:`_finished_episodes`)."""
+    """:func:`episode_goal_rise` for the given episodes (from :func:`_episode_table`)."""
     goal_dim = buffer.observations["achieved_goal"].shape[-1]
     if not -goal_dim <= axis < goal_dim:
         raise ValueError(f"axis {axis} is out of range for a {goal_dim}-dim achieved goal")
@@ -260,7 +255,7 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
     if not np.isfinite(rise_threshold) or rise_threshold <= 0:
         raise ValueError(f"rise_threshold must be a finite distance > 0, got {rise_threshold!r}")
     _check_her_buffer(buffer)
-    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    start_rows, env_indices, lengths, _, _ = _episode_table(buffer)
     rise = _goal_rise(buffer, axis, start_rows, env_indices, lengths)
     if rise.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
@@ -315,7 +310,7 @@ def action_saturation(
         raise ValueError(f"tolerance must be in [0, 1), got {tolerance!r}")
     if newest_episodes is not None and newest_episodes < 1:
         raise ValueError(f"newest_episodes must be a positive integer or None, got {newest_episodes!r}")
-    start_rows, env_indices, lengths, _ = _finished_episodes(buffer)
+    start_rows, env_indices, lengths, _, _ = _episode_table(buffer)
     if start_rows.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
     if newest_episodes is not None:

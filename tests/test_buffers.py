@@ -393,16 +393,18 @@ def test_priorities_are_cached() -> None:
     filler = Filler(buffer, lambda k: 5)
     filler.step(50)
     buffer.sample(32)
-    table, cdf = buffer._cache, buffer._cache_cdf
+    book = buffer._book
+    table, priorities = book._table, book._priorities
+    assert table is not None and priorities is not None
     for _ in range(5):
         buffer.sample(32)
-    assert buffer._cache is table and buffer._cache_cdf is cdf  # not recomputed while nothing changes
+    assert book._table is table and book._priorities is priorities  # not recomputed while nothing changes
+    assert buffer.episode_scores() is table and buffer.episode_priorities() is priorities[2]
     filler.step(5)  # one more finished episode
     buffer.sample(32)
-    assert buffer._cache is not table and buffer.n_episodes == 11
-    table = buffer._cache
+    assert book._table is not table and buffer.n_episodes == 11
     buffer.rescore()
-    assert buffer._cache is None
+    assert book._table is None and book._priorities is None
 
 
 def test_score_stats() -> None:
@@ -523,7 +525,8 @@ def test_pickle_keeps_scores_and_drops_score_fn(score_fn: Callable) -> None:
     # Pickle size: upstream's plus the three score arrays (and a little).
     upstream = make_buffer(buffer_size=500, n_envs=2, cls=HerReplayBuffer)
     Filler(upstream, lambda k: 3 + k % 4).step(300)
-    extra = loaded._transition_scores.nbytes + loaded._episode_score_at_start.nbytes + loaded._episode_id_at_start.nbytes
+    book = loaded._book
+    extra = book.transition_scores.nbytes + book.episode_score_at_start.nbytes + book.episode_id_at_start.nbytes
     assert len(data) < len(pickle.dumps(upstream)) + extra + 4096
 
 

@@ -7,24 +7,15 @@ The functions only use the attributes ``observations`` and ``next_observations``
 
 Validity follows ``HerReplayBuffer``: a transition is valid when its episode is finished and not partly overwritten,
 i.e. ``ep_length > 0`` (the buffer sets the length of an episode to 0 as soon as it starts overwriting it, and only
-writes the length when the episode ends). Episodes may wrap around the end of the storage.
+writes the length when the episode ends). Episodes may wrap around the end of the storage; the episode table comes
+from :mod:`sb3_cai.episodes`.
 """
 
 from typing import Any
 
 import numpy as np
 
-
-def _episode_arrays(buffer: Any) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        ep_start, ep_length = np.asarray(buffer.ep_start), np.asarray(buffer.ep_length)
-    except AttributeError as error:
-        raise TypeError(f"buffer must have the ep_start/ep_length arrays of an SB3 HerReplayBuffer: {error}") from None
-    if ep_length.ndim != 2 or ep_start.shape != ep_length.shape:
-        raise ValueError(
-            f"ep_start and ep_length must both have shape (buffer_size, n_envs), got {ep_start.shape}, {ep_length.shape}"
-        )
-    return ep_start, ep_length
+from sb3_cai.episodes import episode_cells, her_episode_arrays, scan_episodes
 
 
 def valid_transition_indices(buffer: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +25,7 @@ def valid_transition_indices(buffer: Any) -> tuple[np.ndarray, np.ndarray]:
     :param buffer: A ``HerReplayBuffer`` (or anything with its arrays).
     :return: ``(rows, envs)``, two int64 arrays of equal length, sorted by ``rows * n_envs + envs``.
     """
-    _, ep_length = _episode_arrays(buffer)
+    _, ep_length = her_episode_arrays(buffer)
     rows, envs = np.nonzero(ep_length > 0)
     return rows.astype(np.int64), envs.astype(np.int64)
 
@@ -51,21 +42,12 @@ def finished_episodes(buffer: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     :return: ``(start_rows, envs, lengths, age)``: the row of each episode's first transition, its env, its number of
         transitions, and how many rows ago it ended (0 = the last written row), sorted by ``(age, env)``.
     """
-    ep_start, ep_length = _episode_arrays(buffer)
-    buffer_size = ep_length.shape[0]
-    row_index = np.arange(buffer_size)[:, None]
-    # The first transition of an episode is the row whose recorded start is itself.
-    start_rows, envs = np.nonzero((ep_length > 0) & (ep_start == row_index))
-    lengths = ep_length[start_rows, envs]
-    end_rows = (start_rows + lengths - 1) % buffer_size
+    table = scan_episodes(buffer)
+    buffer_size = np.asarray(buffer.ep_length).shape[0]
+    end_rows = (table.start_rows + table.lengths - 1) % buffer_size
     age = (int(buffer.pos) - 1 - end_rows) % buffer_size
-    order = np.lexsort((envs, age))
-    return (
-        start_rows[order].astype(np.int64),
-        envs[order].astype(np.int64),
-        lengths[order].astype(np.int64),
-        age[order].astype(np.int64),
-    )
+    order = np.lexsort((table.env_indices, age))
+    return table.start_rows[order], table.env_indices[order], table.lengths[order], age[order].astype(np.int64)
 
 
 def newest_episode_transition_indices(buffer: Any, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -81,13 +63,9 @@ def newest_episode_transition_indices(buffer: Any, n_episodes: int) -> tuple[np.
     if not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
         raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
     start_rows, envs, lengths, _ = finished_episodes(buffer)
-    start_rows, envs, lengths = start_rows[:n_episodes], envs[:n_episodes], lengths[:n_episodes]
-    total = int(lengths.sum())
-    # Position inside each episode: 0..length-1, built without a Python loop over episodes.
-    episode_offsets = np.cumsum(lengths) - lengths
-    steps = np.arange(total, dtype=np.int64) - np.repeat(episode_offsets, lengths)
-    rows = (np.repeat(start_rows, lengths) + steps) % np.asarray(buffer.ep_length).shape[0]
-    return rows.astype(np.int64), np.repeat(envs, lengths)
+    return episode_cells(
+        start_rows[:n_episodes], envs[:n_episodes], lengths[:n_episodes], np.asarray(buffer.ep_length).shape[0]
+    )
 
 
 def gather_transitions(buffer: Any, rows: np.ndarray, envs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
