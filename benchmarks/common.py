@@ -56,6 +56,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_cai.influence import CAIModel
+from sb3_cai.influence.fast import BatchedForward
 from sb3_cai.influence.utils import single_torch_thread_pool
 from sb3_cai.priorities import episode_priorities
 
@@ -239,7 +240,7 @@ def matmul_workload(model: CAIModel, n_states: int, chunk: int, n_actions: int, 
     def run_chunks(my_rows: list[int]) -> None:
         # Layer outputs go to two preallocated buffers, as in the scorer: fresh multi-MiB outputs per product would
         # cost page faults that are not matmul work (docs/performance.md).
-        buffers = model.new_workspace(rows)
+        buffers = BatchedForward(model).new_workspace(rows)
         with th.inference_mode():
             for r in my_rows:
                 x = x0[:r]

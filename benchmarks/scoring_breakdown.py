@@ -4,15 +4,15 @@ On one chunk of the RL model (4 × 256 Tanh, K = 32, 64 states = 2,048 rows, flo
 median time and the median number of minor page faults per call of:
 
 - the two activations on a (rows × 256) tensor: torch's ``tanh_`` and ``sigmoid_`` (the sigmoid form's activation);
-- ``CAIModel.forward_expanded`` without and with a workspace (``CAIModel.new_workspace``), under
-  ``torch.inference_mode`` and ``CAIModel.weights_cached()`` as the scorer calls it;
-- the ½(upper + lower) KL estimate in the log-space form (``_pairwise_sums_no_grad`` + ``logsumexp``) and in the
-  no-log form the scorer takes (``_bounds_no_grad``);
+- the batched query ``sb3_cai.influence.fast.BatchedForward`` without and with a workspace (``new_workspace``), under
+  ``torch.inference_mode`` and ``BatchedForward.weights_cached()`` as the scorer calls it;
+- the ½(upper + lower) KL estimate in the log-space form (the reference ``sb3_cai.influence.kl.kl_var_prod``) and in
+  the no-log form the scorer takes (``sb3_cai.influence.fast.mixture_bounds_no_grad``);
 - whole ``CAIScorer`` calls, per chunk, with the pooled buffers and without them (``ScorerWithoutPool``);
 - the plain matmul workload of ``bench_scoring.py`` (``common.matmul_workload``) on the same chunk (the baseline).
 
 Whether fresh layer outputs page-fault depends on the allocator's state, i.e. on what else the process allocates: a
-lone ``forward_expanded`` call in this script may show none, the scorer without its pool hundreds per chunk; with the
+lone ``BatchedForward`` call in this script may show none, the scorer without its pool hundreds per chunk; with the
 workspace it is 0.
 
     python benchmarks/scoring_breakdown.py                 # one thread, 300 calls each
@@ -30,8 +30,9 @@ import torch as th
 from common import make_model, matmul_workload, minor_page_faults
 from gymnasium import spaces
 
-from sb3_cai.influence import CAIModel, CAIScorer
-from sb3_cai.influence.kl import _bounds_no_grad, _lower_from_log_overlap, _pairwise_sums_no_grad, _upper_from_kl
+from sb3_cai.influence import CAIScorer
+from sb3_cai.influence.fast import BatchedForward, mixture_bounds_no_grad
+from sb3_cai.influence.kl import kl_var_prod
 
 
 def time_call(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -50,19 +51,19 @@ def time_call(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
 class ScorerWithoutPool(CAIScorer):
     """The scorer as it was before the pooled buffers: every chunk's forward pass allocates fresh layer outputs."""
 
-    def _forward_with_workspace(self, model: CAIModel, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        return model.forward_expanded(obs, actions)
+    def _forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        assert self._batched is not None
+        return self._batched(obs, actions)
 
 
 def log_space_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
-    """½(U + L) from the log-space pairwise sums and ``logsumexp`` (the form used with autograd)."""
-    kl, log_overlap = _pairwise_sums_no_grad(mean, var, want_kl=True, want_overlap=True)
-    return 0.5 * (_upper_from_kl(kl) + _lower_from_log_overlap(var, log_overlap))
+    """½(U + L) from the log-space pairwise terms and ``logsumexp`` (the reference, also used with autograd)."""
+    return kl_var_prod(mean, var)
 
 
 def no_log_var_prod(mean: th.Tensor, var: th.Tensor) -> th.Tensor:
     """½(U + L) from the sums with known scales (the form scoring takes without autograd)."""
-    upper, lower = _bounds_no_grad(mean, var, want_upper=True, want_lower=True)
+    upper, lower = mixture_bounds_no_grad(mean, var)
     return upper.add_(lower).mul_(0.5)
 
 
@@ -86,18 +87,19 @@ def main() -> None:
     actions = th.rand(args.chunk, args.n_actions, 4, generator=gen) * 2 - 1
     pre_activation = th.randn(rows, max(args.hidden), generator=gen) * 1.5
     scratch = pre_activation.clone()
-    workspace = model.new_workspace(rows)
+    batched = BatchedForward(model)
+    workspace = batched.new_workspace(rows)
 
     def activation(name: str) -> Callable[[], object]:
         return lambda: getattr(scratch.copy_(pre_activation), name)()
 
-    with th.inference_mode(), model.weights_cached():
-        mean, var = model.forward_expanded(obs, actions)
+    with th.inference_mode(), batched.weights_cached():
+        mean, var = batched(obs, actions)
         pieces: dict[str, Callable[[], object]] = {
             "tanh_ (rows × width)": activation("tanh_"),
             "sigmoid_ (rows × width)": activation("sigmoid_"),
-            "forward_expanded, fresh outputs": lambda: model.forward_expanded(obs, actions),
-            "forward_expanded, workspace": lambda: model.forward_expanded(obs, actions, workspace=workspace),
+            "BatchedForward, fresh outputs": lambda: batched(obs, actions),
+            "BatchedForward, workspace": lambda: batched(obs, actions, workspace=workspace),
             "KL ½(U + L), log-space form": lambda: log_space_var_prod(mean, var),
             "KL ½(U + L), no-log form": lambda: no_log_var_prod(mean, var),
         }

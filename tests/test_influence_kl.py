@@ -1,6 +1,8 @@
-"""KL of a Gaussian to a Gaussian mixture: closed forms, brute force, Monte Carlo and the bounds of the spec (§1)."""
+"""KL of a Gaussian to a Gaussian mixture: closed forms, brute force, Monte Carlo and the bounds of the spec (§1), for
+the reference (sb3_cai.influence.kl) and for the no-autograd form that scoring takes (sb3_cai.influence.fast)."""
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -8,9 +10,21 @@ import torch as th
 from torch.distributions import Independent, Normal, kl_divergence
 
 from sb3_cai.influence import KL_APPROXIMATIONS, cai_from_gaussians, gaussian_entropy, kl_to_mixture
+from sb3_cai.influence.fast import kl_to_mixture_no_grad
 from sb3_cai.influence.kl import pairwise_kl, pairwise_log_overlap
 
 LOG_2PI = math.log(2 * math.pi)
+
+KLFunction = Callable[..., th.Tensor]
+
+
+def fast_kl(mean: th.Tensor, var: th.Tensor, approx: str = "var_prod") -> th.Tensor:
+    with th.inference_mode():
+        return kl_to_mixture_no_grad(mean, var, approx)  # type: ignore[arg-type]
+
+
+# Every property below holds for both forms of the estimate.
+both_forms = pytest.mark.parametrize("kl", [kl_to_mixture, fast_kl], ids=["reference", "fast"])
 
 
 def random_gaussians(n: int, k: int, d: int, seed: int = 0, dtype: th.dtype = th.float64) -> tuple[th.Tensor, th.Tensor]:
@@ -49,34 +63,38 @@ def brute_force(mean: np.ndarray, var: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+@both_forms
 @pytest.mark.parametrize("approx", KL_APPROXIMATIONS)
-def test_matches_brute_force(approx: str) -> None:
+def test_matches_brute_force(kl: KLFunction, approx: str) -> None:
     mean, var = random_gaussians(4, 5, 3, seed=1)
     expected = brute_force(mean.numpy(), var.numpy())[approx]
-    np.testing.assert_allclose(kl_to_mixture(mean, var, approx).numpy(), expected, rtol=1e-10, atol=1e-12)  # type: ignore[arg-type]
+    np.testing.assert_allclose(kl(mean, var, approx).numpy(), expected, rtol=1e-10, atol=1e-12)
 
 
+@both_forms
 @pytest.mark.parametrize("approx", KL_APPROXIMATIONS)
-def test_one_component_and_identical_components_are_zero(approx: str) -> None:
+def test_one_component_and_identical_components_are_zero(kl: KLFunction, approx: str) -> None:
     mean, var = random_gaussians(6, 1, 3)
-    assert th.equal(kl_to_mixture(mean, var, approx), th.zeros(6, 1, dtype=mean.dtype))  # type: ignore[arg-type]
+    assert th.equal(kl(mean, var, approx), th.zeros(6, 1, dtype=mean.dtype))
     for dtype in (th.float32, th.float64):
         same_mean = mean.to(dtype).expand(-1, 16, -1).contiguous()
         same_var = var.to(dtype).expand(-1, 16, -1).contiguous()
-        kl = kl_to_mixture(same_mean, same_var, approx)  # type: ignore[arg-type]
-        assert kl.shape == (6, 16)
-        assert float(kl.abs().max()) <= 1e-6
+        values = kl(same_mean, same_var, approx)
+        assert values.shape == (6, 16)
+        assert float(values.abs().max()) <= 1e-6
 
 
-def test_well_separated_components_closed_form() -> None:
+@both_forms
+def test_well_separated_components_closed_form(kl: KLFunction) -> None:
     # Far apart: the mixture density at N_1's mass is ½ N_1, so KL = log 2 exactly;
     # U -> log 2 and L -> log 2 + (D/2)(log 2 - 1).
     d = 3
     mean = th.zeros(1, 2, d, dtype=th.float64)
     mean[0, 1] = 1e3
     var = th.ones(1, 2, d, dtype=th.float64)
-    np.testing.assert_allclose(kl_to_mixture(mean, var, "upper").numpy(), math.log(2), rtol=1e-12)
-    np.testing.assert_allclose(kl_to_mixture(mean, var, "lower").numpy(), math.log(2) + d / 2 * (math.log(2) - 1), rtol=1e-12)
+    np.testing.assert_allclose(kl(mean, var, "upper").numpy(), math.log(2), rtol=1e-12)
+    np.testing.assert_allclose(kl(mean, var, "lower").numpy(), math.log(2) + d / 2 * (math.log(2) - 1), rtol=1e-12)
+    np.testing.assert_allclose(kl(mean, var).mean(1).numpy(), math.log(2) + d / 4 * (math.log(2) - 1), rtol=1e-12)
     np.testing.assert_allclose(cai_from_gaussians(mean, var).numpy(), math.log(2) + d / 4 * (math.log(2) - 1), rtol=1e-12)
 
 
@@ -122,13 +140,14 @@ def test_log_overlap_against_numerical_integration() -> None:
         ([0.0, 0.5], [0.5, 0.0], [1.0, 1.0], [1.0, 1.0]),  # close
     ],
 )
-def test_bounds_contain_monte_carlo_kl(params: tuple[list[float], ...]) -> None:
+@both_forms
+def test_bounds_contain_monte_carlo_kl(kl: KLFunction, params: tuple[list[float], ...]) -> None:
     """Two components: L_k <= KL(N_k || ½ N_1 + ½ N_2) <= U_k, the true KL estimated by 200k samples."""
     mu1, mu2, v1, v2 = (th.tensor(p, dtype=th.float64) for p in params)
     mean, var = th.stack([mu1, mu2])[None], th.stack([v1, v2])[None]
     gen = th.Generator().manual_seed(0)
     comps = [Independent(Normal(m, v.sqrt()), 1) for m, v in ((mu1, v1), (mu2, v2))]
-    lower, upper = kl_to_mixture(mean, var, "lower")[0], kl_to_mixture(mean, var, "upper")[0]
+    lower, upper = kl(mean, var, "lower")[0], kl(mean, var, "upper")[0]
     for k in range(2):
         x = mu1.new_empty(200_000, 2).normal_(generator=gen) * var[0, k].sqrt() + mean[0, k]
         log_mix = th.logsumexp(th.stack([c.log_prob(x) for c in comps]), dim=0) - math.log(2)
@@ -137,60 +156,44 @@ def test_bounds_contain_monte_carlo_kl(params: tuple[list[float], ...]) -> None:
         assert float(lower[k]) - 4 * err <= mc <= float(upper[k]) + 4 * err, (float(lower[k]), mc, float(upper[k]))
 
 
-def test_bound_facts_on_random_inputs() -> None:
+@both_forms
+def test_bound_facts_on_random_inputs(kl: KLFunction) -> None:
     k, d = 32, 3
     mean, var = random_gaussians(200, k, d, seed=3)
-    upper, lower = kl_to_mixture(mean, var, "upper"), kl_to_mixture(mean, var, "lower")
-    estimate = kl_to_mixture(mean, var)
-    assert (lower >= 0).all() and (estimate >= 0).all() and (kl_to_mixture(mean, var, "mean") >= 0).all()
+    upper, lower = kl(mean, var, "upper"), kl(mean, var, "lower")
+    estimate = kl(mean, var)
+    assert (lower >= 0).all() and (estimate >= 0).all() and (kl(mean, var, "mean") >= 0).all()
     assert (upper <= math.log(k) + 1e-12).all()
     assert (lower <= math.log(k) + d / 2 * (math.log(2) - 1) + 1e-12).all()
     assert (lower <= upper + 1e-12).all()
     th.testing.assert_close(estimate, 0.5 * (upper + lower))
+    assert float(estimate.mean(1).max()) <= 3.24
     assert float(cai_from_gaussians(mean, var).max()) <= 3.24
 
 
-def test_float32_matches_float64() -> None:
+@both_forms
+def test_float32_matches_float64(kl: KLFunction) -> None:
     mean, var = random_gaussians(64, 32, 3, seed=4)
     for approx in KL_APPROXIMATIONS:
-        double = kl_to_mixture(mean, var, approx)  # type: ignore[arg-type]
-        single = kl_to_mixture(mean.float(), var.float(), approx)  # type: ignore[arg-type]
+        double = kl(mean, var, approx)
+        single = kl(mean.float(), var.float(), approx)
         assert single.dtype == th.float32 and double.dtype == th.float64
         th.testing.assert_close(single.double(), double, rtol=1e-4, atol=1e-5)
 
 
+@both_forms
 @pytest.mark.parametrize("dtype", [th.float32, th.float64])
-def test_extreme_variances_stay_finite_and_bounded(dtype: th.dtype) -> None:
+def test_extreme_variances_stay_finite_and_bounded(kl: KLFunction, dtype: th.dtype) -> None:
     gen = th.Generator().manual_seed(5)
     mean = (th.randn(50, 32, 3, generator=gen) * 1e3).to(dtype)
     var = th.where(th.rand(50, 32, 3, generator=gen) < 0.5, 1e-8, 200.0).to(dtype)
     for approx in KL_APPROXIMATIONS:
-        kl = kl_to_mixture(mean, var, approx)  # type: ignore[arg-type]
-        assert th.isfinite(kl).all() and (kl >= 0).all()
+        values = kl(mean, var, approx)
+        assert th.isfinite(values).all() and (values >= 0).all()
     # ½(U + L) <= log K + (D/4)(log 2 - 1) (≈ 3.24 for K = 32, D = 3), reached by these well-separated components.
     bound = math.log(32) + 3 / 4 * (math.log(2) - 1)
-    assert (kl_to_mixture(mean, var) <= bound + 1e-4).all()
-    assert float(kl_to_mixture(mean, var).max()) > bound - 1e-3
-
-
-@pytest.mark.parametrize("d", [1, 3, 10, 64, 65])
-@pytest.mark.parametrize("dtype", [th.float32, th.float64])
-def test_no_grad_path_matches_the_log_space_path(d: int, dtype: th.dtype) -> None:
-    # Without autograd the bounds come from unshifted sums of exponentials and a product of variance ratios instead of
-    # one log per pair and dimension (up to D = 64; D = 65 takes the log-space path). Both must agree, also for
-    # variances from 1e-8 to 1e3 and means far apart; the autograd path is the log-space (logsumexp) formula.
-    gen = th.Generator().manual_seed(d)
-    mean = th.randn(40, 16, d, generator=gen, dtype=th.float64) * th.logspace(-4, 3, 40, dtype=th.float64)[:, None, None]
-    var = 10.0 ** (th.rand(40, 16, d, generator=gen, dtype=th.float64) * 11 - 8)
-    mean, var = mean.to(dtype), var.to(dtype)
-    tolerance = {"rtol": 1e-10, "atol": 1e-10} if dtype == th.float64 else {"rtol": 1e-4, "atol": 2e-5}
-    for approx in ("var_prod", "upper", "lower"):
-        fast = kl_to_mixture(mean, var, approx)  # type: ignore[arg-type]
-        reference = kl_to_mixture(mean.requires_grad_(True), var, approx).detach()  # type: ignore[arg-type]
-        mean = mean.detach()
-        assert th.isfinite(fast).all() and (fast >= 0).all()
-        th.testing.assert_close(fast, reference, **tolerance)  # type: ignore[arg-type]
-    assert float(kl_to_mixture(mean, var).max()) > 1.0  # the rows span near-identical to well-separated mixtures
+    assert (kl(mean, var) <= bound + 1e-4).all()
+    assert float(kl(mean, var).max()) > bound - 1e-3
 
 
 def test_cai_is_mean_over_components_and_differentiable() -> None:
@@ -210,9 +213,10 @@ def test_entropy_closed_form() -> None:
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
-def test_cuda_matches_cpu() -> None:
+@both_forms
+def test_cuda_matches_cpu(kl: KLFunction) -> None:
     mean, var = random_gaussians(16, 32, 3, seed=7, dtype=th.float32)
-    th.testing.assert_close(kl_to_mixture(mean.cuda(), var.cuda()).cpu(), kl_to_mixture(mean, var), rtol=1e-4, atol=1e-5)
+    th.testing.assert_close(kl(mean.cuda(), var.cuda()).cpu(), kl(mean, var), rtol=1e-4, atol=1e-5)
 
 
 def test_bad_inputs_raise() -> None:

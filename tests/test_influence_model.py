@@ -1,4 +1,5 @@
-"""The forward model: architecture of spec §2, initialisation, variance range, save/load and the NLL."""
+"""The forward model: architecture of spec §2, initialisation, variance range, save/load and the NLL (its fast batched
+query is checked against it in test_influence_fast.py)."""
 
 import math
 from pathlib import Path
@@ -134,141 +135,15 @@ def test_save_and_load_round_trip(tmp_path: Path) -> None:
     model.save(path)
     loaded = CAIModel.load(path, device="cpu")
     assert not loaded.training
-    assert loaded.get_constructor_kwargs() == model.get_constructor_kwargs() == model.arch
+    kwargs = model.get_constructor_kwargs()
+    assert loaded.get_constructor_kwargs() == kwargs
     assert loaded.target_scale == 50.0
     for a, b in zip(model(obs, action), loaded(obs, action), strict=True):
         assert th.equal(a, b)
-    rebuilt = CAIModel.from_kwargs(model.arch)
+    rebuilt = CAIModel.from_kwargs(kwargs)
     assert type(rebuilt.activations[0]) is Swish
-
-
-@pytest.mark.parametrize("training", [False, True])
-def test_forward_expanded_matches_forward(training: bool) -> None:
-    model = CAIModel(25, 4, 3, hidden_sizes=(64, 64))
-    model.train()
-    model(*make_inputs(512))
-    model.train(training)
-    obs, _ = make_inputs(9)
-    actions = th.rand(9, 5, 4)
-    mean, var = model.forward_expanded(obs, actions)
-    flat_mean, flat_var = model(obs.repeat_interleave(5, dim=0), actions.reshape(45, 4))
-    assert mean.shape == var.shape == (9, 5, 3)
-    th.testing.assert_close(mean.reshape(45, 3), flat_mean, rtol=1e-5, atol=1e-5)
-    th.testing.assert_close(var.reshape(45, 3), flat_var, rtol=1e-5, atol=1e-5)
-
-
-def big_pre_activation_model(activation: str = "tanh", dtype: th.dtype = th.float32) -> CAIModel:
-    """A model with biases and large weights, so that every Tanh is driven into saturation somewhere."""
-    th.manual_seed(1)
-    model = CAIModel(25, 4, 3, hidden_sizes=(64, 48, 64), activation=activation, spectral_norm_hidden=True).to(dtype)
-    with th.no_grad():
-        for layer in model.hidden:
-            layer.bias.normal_(0.0, 1.0)  # type: ignore[operator]
-        model.mean_head.bias.normal_(0.0, 1.0)
-        model.var_head.bias.normal_(0.0, 1.0)
-        model.hidden[0].parametrizations.weight.original.mul_(4.0)  # type: ignore[union-attr, operator]
-    model.train()
-    model(*(t.to(dtype) for t in make_inputs(512)))
-    return model.eval()
-
-
-def test_sigmoid_form_of_tanh_network_is_exact_in_float64() -> None:
-    # tanh(z) = 2σ(2z) − 1 with the affine maps folded into the weights is the same function: in float64 the batched
-    # query and the plain Tanh forward agree to rounding, also where the units saturate.
-    model = big_pre_activation_model(dtype=th.float64)
-    assert model._tanh_as_sigmoid
-    obs, _ = make_inputs(16)
-    obs, actions = obs.double(), th.rand(16, 7, 4, dtype=th.float64) * 2 - 1
-    with th.no_grad(), parametrize.cached():
-        mean, var = model.forward_expanded(obs, actions)
-        flat_mean, flat_var = model(obs.repeat_interleave(7, dim=0), actions.reshape(-1, 4))
-        first = model.hidden[0](model.input_norm(th.cat([obs.repeat_interleave(7, 0), actions.reshape(-1, 4)], 1)))
-    assert float(first.abs().max()) > 5.0  # saturated units are part of the check
-    th.testing.assert_close(mean.reshape(-1, 3), flat_mean, rtol=1e-12, atol=1e-12)
-    th.testing.assert_close(var.reshape(-1, 3), flat_var, rtol=1e-12, atol=1e-12)
-
-
-@pytest.mark.parametrize("activation", ["tanh", "relu"])
-def test_workspace_gives_the_same_outputs_and_is_reused(activation: str) -> None:
-    model = big_pre_activation_model(activation)
-    assert model._tanh_as_sigmoid == (activation == "tanh")
-    obs, _ = make_inputs(10)
-    actions = th.rand(10, 6, 4) * 2 - 1
-    workspace = model.new_workspace(100)
-    assert [buffer.shape for buffer in workspace] == [(100 * 64,), (100 * 64,)]
-    assert model.new_workspace_size(60) == 60 * 64
-    with th.inference_mode():
-        expected = model.forward_expanded(obs, actions)
-        for _ in range(2):  # a second call on the used buffers must not see the first call's values
-            got = model.forward_expanded(obs, actions, workspace=workspace)
-            for a, b in zip(got, expected, strict=True):
-                th.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
-                assert a.untyped_storage().data_ptr() not in {w.untyped_storage().data_ptr() for w in workspace}
-    flat_mean, _ = model(obs.repeat_interleave(6, dim=0), actions.reshape(60, 4))
-    th.testing.assert_close(got[0].reshape(60, 3), flat_mean.detach(), rtol=1e-5, atol=1e-5)
-
-
-def test_weights_cached_computes_the_batched_query_weights_once() -> None:
-    model = big_pre_activation_model()
-    obs, _ = make_inputs(5)
-    actions = th.rand(5, 4, 4) * 2 - 1
-    with th.no_grad():
-        expected = model.forward_expanded(obs, actions)
-        with model.weights_cached():
-            assert model._eval_layers_cache is None
-            first = model.forward_expanded(obs, actions)
-            layers = model._eval_layers_cache
-            assert layers is not None
-            with model.spectral_norm_cached():  # nested (the old name): the same cache
-                model.forward_expanded(obs, actions)
-            assert model._eval_layers_cache is layers
-            second = model.forward_expanded(obs, actions)
-            assert model._eval_layers_cache is layers
-        assert model._eval_layers_cache is None  # dropped with the outermost context
-    for got in (first, second):
-        for a, b in zip(got, expected, strict=True):
-            assert th.equal(a, b)
-    with model.weights_cached():  # with autograd on, nothing is cached (the graph must reach the parameters)
-        mean, _ = model.forward_expanded(obs, actions)
-        assert model._eval_layers_cache is None
-        mean.sum().backward()
-    assert model.mean_head.weight.grad is not None and float(model.mean_head.weight.grad.abs().sum()) > 0
-
-
-def test_batched_query_uses_each_layers_own_activation() -> None:
-    # An activation class with parameters (PReLU) gets one instance per layer; the batched query must apply each
-    # layer's own, as forward does.
-    model = CAIModel(25, 4, 3, hidden_sizes=(16, 16, 16), activation=nn.PReLU)
-    with th.no_grad():
-        for slope, activation in zip((0.05, 0.5, -0.7), model.activations, strict=True):
-            activation.weight.fill_(slope)  # type: ignore[operator]
-    model.train()
-    model(*make_inputs(256))
-    model.eval()
-    obs, _ = make_inputs(6)
-    actions = th.rand(6, 5, 4) * 2 - 1
-    with th.no_grad():
-        mean, var = model.forward_expanded(obs, actions, workspace=model.new_workspace(30))
-        flat_mean, flat_var = model(obs.repeat_interleave(5, dim=0), actions.reshape(30, 4))
-    th.testing.assert_close(mean.reshape(30, 3), flat_mean, rtol=1e-5, atol=1e-6)
-    th.testing.assert_close(var.reshape(30, 3), flat_var, rtol=1e-5, atol=1e-6)
-
-
-def test_workspace_errors() -> None:
-    model = CAIModel(25, 4, 3, hidden_sizes=(32,)).eval()
-    obs, _ = make_inputs(4)
-    actions = th.rand(4, 3, 4)
-    with pytest.raises(RuntimeError, match="no_grad"):
-        model.forward_expanded(obs, actions, workspace=model.new_workspace(12))
-    with th.no_grad():
-        with pytest.raises(ValueError, match="at least 384 elements"):
-            model.forward_expanded(obs, actions, workspace=model.new_workspace(11))
-        with pytest.raises(ValueError, match="two 1-D tensors"):
-            model.forward_expanded(obs, actions, workspace=model.new_workspace(12)[:1])
-        with pytest.raises(TypeError, match="dtype"):
-            model.forward_expanded(obs, actions, workspace=tuple(b.double() for b in model.new_workspace(12)))
-    with pytest.raises(ValueError, match="rows"):
-        model.new_workspace(0)
+    kwargs["target_scale"] = 0.0  # a copy: editing it leaves the model's record alone
+    assert model.get_constructor_kwargs()["target_scale"] == 50.0
 
 
 def test_gaussian_nll_closed_form() -> None:
@@ -304,5 +179,3 @@ def test_bad_arguments_raise() -> None:
         model(obs, action[:, :3])
     with pytest.raises(ValueError, match="batch size"):
         model(obs, action[:3])
-    with pytest.raises(ValueError, match="actions"):
-        model.forward_expanded(obs, action)

@@ -16,6 +16,7 @@ from torch import nn
 
 import sb3_cai
 from sb3_cai.influence import CAIModel, CAIScorer
+from sb3_cai.influence.fast import BatchedForward
 
 BOX1 = spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
 
@@ -173,41 +174,56 @@ def test_activation_buffers_are_pooled_and_reused() -> None:
     obs = np.random.default_rng(4).normal(size=(50, 25))
     space = spaces.Box(-1, 1, (4,))
     scorer = CAIScorer(model, space, seed=5, chunk_size=4, n_threads=2)
+    workspace_size = BatchedForward(model).workspace_size
 
-    def pooled() -> list[tuple[th.Tensor, th.Tensor]]:
-        items = []
-        while not scorer._workspaces.empty():
-            items.append(scorer._workspaces.get_nowait())
+    def pooled(scorer: CAIScorer = scorer) -> list[tuple[th.Tensor, th.Tensor]]:
+        assert scorer._batched is not None
+        pool, items = scorer._batched._workspaces, []
+        while not pool.empty():
+            items.append(pool.get_nowait())
         for item in items:
-            scorer._workspaces.put(item)
+            pool.put(item)
         return items
 
     candidates = scorer.sample_actions(50)
     first = scorer.action_scores(obs, candidates)
     buffers = pooled()
     assert 1 <= len(buffers) <= 2  # at most one per thread at work, each sized for a full chunk of 4 × 32 rows
-    assert all(b.numel() == model.new_workspace_size(4 * 32) for pair in buffers for b in pair)
+    assert all(b.numel() == workspace_size(4 * 32) for pair in buffers for b in pair)
     pointers = {pair[0].data_ptr() for pair in buffers}
     np.testing.assert_array_equal(scorer.action_scores(obs, candidates), first)  # used buffers: same results
-    assert {pair[0].data_ptr() for pair in pooled()} == pointers  # the second call reused them
+    # The second call reused them (a second pair appears only if both workers ran at once where the first call's had not).
+    after = {pair[0].data_ptr() for pair in pooled()}
+    assert pointers <= after and len(after) <= 2
+    serial = CAIScorer(model, space, seed=5, chunk_size=4, n_threads=1)  # one thread at work: exactly one pair, reused
+    serial(obs)
+    (pair,) = pooled(serial)
+    serial(obs)
+    assert [other[0].data_ptr() for other in pooled(serial)] == [pair[0].data_ptr()]
     np.testing.assert_allclose(
         CAIScorer(model, space, n_threads=1).action_scores(obs, candidates), first, rtol=1e-5, atol=1e-7
     )
     # Deep copies (and pickles, where the model pickles: torch does not pickle spectral-norm parametrizations) drop
     # the pool, which is scratch space, and keep the generator's position.
     clone = copy.deepcopy(scorer)
-    assert clone._workspaces.empty()
+    assert not pooled(clone) and clone.model is not model and clone._batched.model is clone.model  # type: ignore[union-attr]
     np.testing.assert_array_equal(clone.action_scores(obs, candidates), first)
     np.testing.assert_array_equal(clone.sample_actions(3), copy.deepcopy(scorer).sample_actions(3))
+    picklable = CAIModel(25, 4, 3, hidden_sizes=(8,), spectral_norm_variance=False).eval()
+    pickled = CAIScorer(picklable, space, seed=2, chunk_size=4)
+    reference = pickled(obs)
+    assert pooled(pickled)
+    unpickled = pickle.loads(pickle.dumps(pickled))
+    assert not pooled(unpickled) and unpickled._batched.model is unpickled.model
+    np.testing.assert_array_equal(unpickled(obs), pickled(obs))
+    fresh = pickle.loads(pickle.dumps(CAIScorer(picklable, space, seed=2, chunk_size=4)))
+    np.testing.assert_array_equal(fresh(obs), reference)
     plain = CAIScorer(LinearGaussian(1.0, 0.5), BOX1, seed=2)
-    plain._workspaces.put(model.new_workspace(1))
-    unpickled = pickle.loads(pickle.dumps(plain))
-    assert unpickled._workspaces.empty()
-    np.testing.assert_array_equal(unpickled(np.zeros((5, 1))), plain(np.zeros((5, 1))))
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(plain))(np.zeros((5, 1))), plain(np.zeros((5, 1))))
     # More candidates per state than the buffers were sized for: they are replaced by larger ones.
     contributions = scorer.action_scores(obs[:4], np.random.default_rng(0).uniform(-1, 1, (4, 40, 4)))
     assert contributions.shape == (4, 40)
-    assert max(pair[0].numel() for pair in pooled()) == model.new_workspace_size(4 * 40)
+    assert max(pair[0].numel() for pair in pooled()) == workspace_size(4 * 40)
 
 
 def test_chunk_threads_auto_choice_and_errors() -> None:
@@ -225,7 +241,7 @@ def test_chunk_threads_auto_choice_and_errors() -> None:
     assert th.get_num_threads() == process_threads
 
 
-def test_generic_module_path_matches_forward_expanded() -> None:
+def test_generic_module_path_matches_batched_forward() -> None:
     model = trained_like_model().eval()
 
     class Plain(nn.Module):
@@ -340,5 +356,5 @@ def test_benchmark_smoke() -> None:
     assert "states/s" in result.stdout and "matmul" in result.stdout
     assert re.search(r"minor page faults per chunk: scorer \d+, matmul \d+", result.stdout)
     breakdown = run_benchmark_smoke("scoring_breakdown.py")
-    for piece in ("tanh_", "sigmoid_", "forward_expanded, workspace", "no-log form", "without the pool", "matmul workload"):
+    for piece in ("tanh_", "sigmoid_", "BatchedForward, workspace", "no-log form", "without the pool", "matmul workload"):
         assert re.search(rf"{re.escape(piece)}.*\s\d+\.\d{{3}}\s+\d+\n", breakdown.stdout), piece

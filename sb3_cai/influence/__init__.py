@@ -1,6 +1,8 @@
 """The influence core: KL-to-mixture estimates, the Gaussian forward model, the scorer and the trainer.
 
-This package knows tensors and models, never SB3 algorithms; the replay-buffer helpers in
+The paper's math is written once in :mod:`sb3_cai.influence.model` (the forward model) and
+:mod:`sb3_cai.influence.kl` (the KL bounds); :mod:`sb3_cai.influence.fast` holds the equivalent, faster forms that
+the scorer runs. This package knows tensors and models, never SB3 algorithms; the replay-buffer helpers in
 :mod:`sb3_cai.influence.buffer_data` are duck-typed on the arrays of an SB3 ``HerReplayBuffer``.
 """
 

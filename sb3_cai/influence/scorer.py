@@ -1,6 +1,5 @@
 """From raw observations to CAI scores: sample actions, query the forward model in one batched pass, estimate the KL."""
 
-import queue
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -11,7 +10,8 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn.utils import parametrize
 
-from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy, kl_to_mixture
+from sb3_cai.influence.fast import BatchedForward, kl_to_mixture_no_grad
+from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.utils import module_mode, single_torch_thread_pool
 
@@ -58,12 +58,14 @@ class CAIScorer:
     each, and returns ``CAI(s) = mean_k KL(N_k || (1/K) Σ_m N_m)``. States are processed in chunks of bounded memory
     with one batched forward pass per chunk, under ``torch.inference_mode`` and with the model in eval mode (input
     BatchNorm uses its running statistics, so a state's score does not depend on the other states in the batch); the
-    previous train/eval mode of every submodule is restored afterwards.
+    previous train/eval mode of every submodule is restored afterwards. The KL estimate is
+    :func:`~sb3_cai.influence.fast.kl_to_mixture_no_grad`, the fast form of
+    :func:`~sb3_cai.influence.kl.kl_to_mixture`.
 
-    The model can be a :class:`~sb3_cai.influence.model.CAIModel` or any ``nn.Module`` with integer attributes
-    ``obs_dim`` and ``action_dim`` and ``forward(obs (B, obs_dim), action (B, action_dim)) -> (mean, var)`` of shape
-    (B, D) each. If it has ``forward_expanded(obs (N, obs_dim), actions (N, K, action_dim)) -> (N, K, D)`` tensors,
-    that faster path is used.
+    The model can be a :class:`~sb3_cai.influence.model.CAIModel`, queried through the equivalent and faster
+    :class:`~sb3_cai.influence.fast.BatchedForward`, or any ``nn.Module`` with integer attributes ``obs_dim`` and
+    ``action_dim`` and ``forward(obs (B, obs_dim), action (B, action_dim)) -> (mean, var)`` of shape (B, D) each,
+    called on the states repeated K times.
 
     Scores are returned as ``float64`` NumPy arrays (computed in the model's dtype, usually float32), so that sums over
     episodes and rankings downstream do not lose precision.
@@ -97,7 +99,7 @@ class CAIScorer:
     ) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
-        self.model = model
+        self._model = model
         self.action_space = _check_box(action_space)
         self.obs_dim = _model_dim(model, "obs_dim")
         self.action_dim = _model_dim(model, "action_dim")
@@ -124,19 +126,13 @@ class CAIScorer:
         self._rng = np.random.default_rng(seed)
         self._low = self.action_space.low.astype(np.float64)
         self._range = self.action_space.high.astype(np.float64) - self._low
-        # Activation buffers of a CAIModel on the CPU, one per thread at work, reused from chunk to chunk and call to
-        # call (see CAIModel.forward_expanded's workspace): a few MiB that spare up to thousands of page faults per chunk.
-        self._workspaces: queue.SimpleQueue[tuple[th.Tensor, th.Tensor]] = queue.SimpleQueue()
+        # The fast query of a CAIModel; it also keeps the activation buffers that the chunks reuse on the CPU.
+        self._batched = BatchedForward(model) if isinstance(model, CAIModel) else None
 
-    def __getstate__(self) -> dict[str, object]:
-        """Pickle without the pooled activation buffers (a queue; they are scratch space, rebuilt on demand)."""
-        state = dict(self.__dict__)
-        del state["_workspaces"]
-        return state
-
-    def __setstate__(self, state: dict[str, object]) -> None:
-        self.__dict__.update(state)
-        self._workspaces = queue.SimpleQueue()
+    @property
+    def model(self) -> nn.Module:
+        """The forward model (fixed at construction)."""
+        return self._model
 
     @property
     def rng(self) -> np.random.Generator:
@@ -180,7 +176,7 @@ class CAIScorer:
         :return: Scores of shape (N,), float64, each ``>= 0``.
         """
         obs = self._check_obs(obs)
-        return self._map_chunks(obs, lambda o, a: kl_to_mixture(*self._predict(o, a), self.approx, validate=False).mean(1))
+        return self._map_chunks(obs, lambda o, a: kl_to_mixture_no_grad(*self._predict(o, a), self.approx).mean(1))
 
     def action_scores(self, obs: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """
@@ -201,7 +197,7 @@ class CAIScorer:
         if not np.issubdtype(candidates.dtype, np.number) or not np.all(np.isfinite(candidates)):
             raise ValueError("candidates contain non-finite or non-numeric values")
         return self._map_chunks(
-            obs, lambda o, a: kl_to_mixture(*self._predict(o, a), self.approx, validate=False), candidates=candidates
+            obs, lambda o, a: kl_to_mixture_no_grad(*self._predict(o, a), self.approx), candidates=candidates
         )
 
     def entropy(self, obs: np.ndarray) -> np.ndarray:
@@ -253,7 +249,7 @@ class CAIScorer:
                 return result.cpu().numpy()
 
         n_threads = min(self.n_threads, len(bounds))
-        weights_cached = self.model.weights_cached() if isinstance(self.model, CAIModel) else parametrize.cached()
+        weights_cached = self._batched.weights_cached() if self._batched is not None else parametrize.cached()
         with module_mode(self.model, False), weights_cached:
             if n_threads <= 1:
                 for start, stop in bounds:
@@ -287,28 +283,10 @@ class CAIScorer:
                     future.cancel()
                 raise
 
-    def _forward_with_workspace(self, model: CAIModel, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """``model.forward_expanded`` with activation buffers taken from (and given back to) the scorer's pool."""
-        rows = actions.shape[0] * actions.shape[1]
-        try:
-            workspace = self._workspaces.get_nowait()
-        except queue.Empty:
-            workspace = model.new_workspace(max(rows, self.chunk_size * self.n_actions))
-        if workspace[0].numel() < model.new_workspace_size(rows) or workspace[0].dtype != obs.dtype:
-            workspace = model.new_workspace(rows)  # a larger K of candidates, or another dtype: replace it
-        try:
-            return model.forward_expanded(obs, actions, workspace=workspace)
-        finally:
-            self._workspaces.put(workspace)
-
-    def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""
+    def _forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The model's ``(mean, var)`` for K actions per state, each of shape (N, K, D)."""
         n_states, n_actions = actions.shape[:2]
-        if isinstance(self.model, CAIModel) and self.device.type == "cpu":
-            mean, var = self._forward_with_workspace(self.model, obs, actions)
-        elif callable(forward_expanded := getattr(self.model, "forward_expanded", None)):
-            mean, var = forward_expanded(obs, actions)
-        else:
+        if self._batched is None:
             flat_obs = obs.unsqueeze(1).expand(-1, n_actions, -1).reshape(n_states * n_actions, -1)
             mean, var = self.model(flat_obs, actions.reshape(n_states * n_actions, -1))
             if mean.ndim != 2 or mean.shape != var.shape or mean.shape[0] != n_states * n_actions:
@@ -316,7 +294,16 @@ class CAIScorer:
                     f"model must return mean and var of shape (B={n_states * n_actions}, D) each, "
                     f"got {tuple(mean.shape)} and {tuple(var.shape)}"
                 )
-            mean, var = mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
+            return mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
+        if self.device.type != "cpu":
+            return self._batched(obs, actions)
+        # On the CPU fresh multi-MiB layer outputs per chunk can cost thousands of page faults: reuse buffers.
+        return self._batched.call_pooled(obs, actions, min_rows=self.chunk_size * self.n_actions)
+
+    def _predict(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """One batched forward pass for K actions per state; returns checked (mean, var) of shape (N, K, D)."""
+        n_states, n_actions = actions.shape[:2]
+        mean, var = self._forward(obs, actions)
         if mean.shape != var.shape or mean.ndim != 3 or mean.shape[:2] != (n_states, n_actions):
             raise ValueError(
                 f"model must return mean and var of shape (N={n_states}, K={n_actions}, D) each, "
