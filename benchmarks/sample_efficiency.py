@@ -224,20 +224,27 @@ def _claimed(lock: Path) -> Iterator[int | None]:
             lock.unlink(missing_ok=True)
 
 
-def time_split(run_dir: Path) -> dict[str, float]:
+def time_split(run_dir: Path) -> dict[str, float | None]:
     """Seconds spent in CAI model training and rescoring (sums of the ``cai/`` TensorBoard scalars) and in total.
+
+    A run folder without TensorBoard events (the committed ``results/`` keeps none) gives ``None`` for the split:
+    unknown, not zero.
 
     :param run_dir: The run directory.
     """
-    scalars = read_scalars(run_dir, ("cai/train_seconds", "cai/rescore_seconds"))
-    totals = {
-        "model_train_s": float(scalars["cai/train_seconds"][:, 1].sum()),
-        "rescore_s": float(scalars["cai/rescore_seconds"][:, 1].sum()),
-    }
     rows = read_results(run_dir)
-    totals["total_s"] = rows[-1]["wall_time_s"] if rows else float("nan")
-    totals["agent_and_env_s"] = totals["total_s"] - totals["model_train_s"] - totals["rescore_s"]
-    return totals
+    total_s = rows[-1]["wall_time_s"] if rows else float("nan")
+    if not any((run_dir / "tb").glob("*")):
+        return {"model_train_s": None, "rescore_s": None, "total_s": total_s, "agent_and_env_s": None}
+    scalars = read_scalars(run_dir, ("cai/train_seconds", "cai/rescore_seconds"))
+    model_train_s = float(scalars["cai/train_seconds"][:, 1].sum())
+    rescore_s = float(scalars["cai/rescore_seconds"][:, 1].sum())
+    return {
+        "model_train_s": model_train_s,
+        "rescore_s": rescore_s,
+        "total_s": total_s,
+        "agent_and_env_s": total_s - model_train_s - rescore_s,
+    }
 
 
 #: ``cai/`` TensorBoard scalars summarised per run by :func:`cai_diagnostics`: (tag, key, reduction).

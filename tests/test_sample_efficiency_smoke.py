@@ -151,6 +151,10 @@ def test_arms_alone_are_a_study_and_nothing_is_an_error(tmp_path: Path) -> None:
     summary = json.loads((out / "OneDSlide-v0_summary.json").read_text())
     assert list(summary["presets"]) == ["prio-a0.5"]
     assert summary["presets"]["prio-a0.5"]["seeds"]["0"]["final_success"] == 0.5
+    # a run folder without TensorBoard events (as committed under results/): the time split is unknown, not zero
+    seed_0 = summary["presets"]["prio-a0.5"]["seeds"]["0"]
+    assert seed_0["total_s"] == 3.0
+    assert seed_0["model_train_s"] is None and seed_0["rescore_s"] is None and seed_0["agent_and_env_s"] is None
     with pytest.raises(SystemExit, match="nothing to run"):
         bench.main(["--presets", *common])
 
