@@ -233,10 +233,7 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         return total
 
     def rescore(
-        self,
-        score_fn: ScoreFn | None = None,
-        batch_size: int | None = None,
-        newest_episodes: int | None = None,
+        self, score_fn: ScoreFn | None = None, batch_size: int | None = None, newest_episodes: int | None = None
     ) -> int:
         """
         Recompute the scores of stored transitions (the paper rescores the whole buffer after each model update).
@@ -262,12 +259,9 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         table = self.episode_scores()
         # The table is in finishing order: the newest episodes are last.
         first = 0 if newest_episodes is None else max(table.start_rows.shape[0] - int(newest_episodes), 0)
+        starts, envs, lengths = table.start_rows[first:], table.env_indices[first:], table.lengths[first:]
         return self._score_episodes(
-            fn,
-            table.start_rows[first:],
-            table.env_indices[first:],
-            table.lengths[first:],
-            self.score_batch_size if batch_size is None else int(batch_size),
+            fn, starts, envs, lengths, self.score_batch_size if batch_size is None else int(batch_size)
         )
 
     # ------------------------------------------------------------------ storage hooks
@@ -312,9 +306,8 @@ class CAIHerReplayBuffer(HerReplayBuffer):
     @property
     def transition_scores(self) -> np.ndarray:
         """
-        Read-only view (buffer_size, n_envs) of the transition scores, aligned with the storage arrays: cell
-        ``[t, e]`` holds CAI(``observations["observation"][t, e]``), the score of the transition stored there.
-        NaN where the cell is empty, belongs to an unfinished or overwritten episode, or is not scored yet.
+        Read-only view (buffer_size, n_envs): cell ``[t, e]`` holds CAI(``observations["observation"][t, e]``); NaN
+        where the cell is empty, belongs to an unfinished or overwritten episode, or is not scored yet.
         """
         view = self._book.transition_scores.view()
         view.flags.writeable = False
@@ -325,11 +318,8 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         return self._book.table()
 
     def episode_priorities(self) -> np.ndarray:
-        """
-        The sampling distribution over the episodes of :meth:`episode_scores` (same order), summing to 1.
-
-        Uniform while no episode has a score, or when ``prioritization="uniform"``.
-        """
+        """The sampling distribution over the episodes of :meth:`episode_scores` (same order); uniform while no
+        episode has a score, or when ``prioritization="uniform"``."""
         return self._book.priorities(self.prioritization, self.alpha)[0]
 
     @property
@@ -396,11 +386,7 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         return self._bonus_enabled
 
     def _rewards_with_scores(
-        self,
-        batch_indices: np.ndarray,
-        env_indices: np.ndarray,
-        desired_goal: np.ndarray | None,
-        env: VecNormalize | None,
+        self, batch_indices: np.ndarray, env_indices: np.ndarray, desired_goal: np.ndarray | None, env: VecNormalize | None
     ) -> th.Tensor | None:
         """
         With a bonus env and scores: the (normalized) rewards ``compute_reward(next achieved goal, desired_goal or the
@@ -419,15 +405,10 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         return self.to_torch(self._normalize_reward(rewards, env))
 
     def _get_real_samples(
-        self,
-        batch_indices: np.ndarray,
-        env_indices: np.ndarray,
-        env: VecNormalize | None = None,
+        self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
     ) -> DictReplayBufferSamples:
-        """
-        Upstream real samples; with a bonus env, their rewards are recomputed by ``compute_reward`` from the stored
-        next achieved goal and desired goal plus the current scores (stored rewards are extrinsic, from ``step()``).
-        """
+        """Upstream real samples; with a bonus env, rewards from ``compute_reward`` with the scores (stored ones are
+        extrinsic, from ``step()``)."""
         data = super()._get_real_samples(batch_indices, env_indices, env)
         rewards = self._rewards_with_scores(batch_indices, env_indices, None, env)
         return data if rewards is None else data._replace(rewards=rewards)
@@ -438,15 +419,10 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         return self._relabeled_goals
 
     def _get_virtual_samples(
-        self,
-        batch_indices: np.ndarray,
-        env_indices: np.ndarray,
-        env: VecNormalize | None = None,
+        self, batch_indices: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None = None
     ) -> DictReplayBufferSamples:
-        """
-        Upstream relabeled samples; with a bonus env, their rewards are computed again for the goals upstream drew,
-        with the scores in the infos (upstream hands ``compute_reward`` infos it builds itself).
-        """
+        """Upstream relabeled samples; with a bonus env, rewards computed again for the goals upstream drew, with the
+        scores in the infos (upstream hands ``compute_reward`` infos it builds itself)."""
         data = super()._get_virtual_samples(batch_indices, env_indices, env)
         goals, self._relabeled_goals = self._relabeled_goals, None
         assert goals is not None, "upstream _get_virtual_samples() draws its goals with _sample_goals()"
@@ -461,11 +437,8 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         self._bonus_enabled = None
 
     def __getstate__(self) -> dict[str, Any]:
-        """
-        State for pickling (``model.save_replay_buffer``): upstream drops ``env``; this also drops the score
-        function (a torch model or closure must not end up in the pickle). Scores, episode scores and finishing
-        numbers are kept (in the score book), so priorities are identical after loading.
-        """
+        """Upstream's state (without ``env``) without the score function (no torch model or closure in the pickle);
+        the score book is kept, so priorities are identical after loading."""
         state = super().__getstate__()
         state.update(_score_fn=None, _bonus_enabled=None, _pending_episodes=[], _relabeled_goals=None)
         return state

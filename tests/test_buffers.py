@@ -18,6 +18,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 from sb3_cai import CAIBonusWrapper, CAIHerReplayBuffer
+from sb3_cai.episodes import EpisodeTable, scan_episodes
 from sb3_cai.priorities import average_ranks_descending, episode_priorities
 
 try:
@@ -258,6 +259,43 @@ def test_wrap_around_drops_overwritten_episodes(n_envs: int) -> None:
         rebuilt = pickle.loads(pickle.dumps(buffer))
         for got, want in zip(buffer.episode_scores(), rebuilt.episode_scores(), strict=True):
             np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_one_episode_table_for_every_reader(n_envs: int) -> None:
+    """The CAI buffer's incremental table, the storage scan of a plain HER buffer and its cells all agree."""
+    cai = make_buffer(buffer_size=41, n_envs=n_envs, score_fn=known_score)
+    plain = make_buffer(buffer_size=41, n_envs=n_envs, cls=HerReplayBuffer)
+    fillers = [Filler(buffer, lambda k: 2 + k % 5) for buffer in (cai, plain)]
+    for n_steps in (3, 17, 40, 9, 33):  # before and after wrap-around
+        for filler in fillers:
+            filler.step(n_steps)
+        table, scanned = cai.episode_scores(), scan_episodes(plain)
+        assert np.isnan(scanned.scores).all() and (scanned.episode_ids == -1).all()
+
+        def episodes(t: EpisodeTable) -> set[tuple[int, int, int]]:
+            return set(zip(t.start_rows.tolist(), t.env_indices.tolist(), t.lengths.tolist(), strict=True))
+
+        assert episodes(table) == episodes(scanned) == episodes(scan_episodes(cai))
+        assert len(episodes(table)) == len(table.start_rows) == cai.n_episodes
+        # The cells of the table are exactly the sampleable ones, each once.
+        rows, envs = table.cells(cai.buffer_size)
+        valid_rows, valid_envs = np.nonzero(cai.ep_length > 0)
+        cells = sorted(zip(rows.tolist(), envs.tolist(), strict=True))
+        assert cells == sorted(zip(valid_rows.tolist(), valid_envs.tolist(), strict=True))
+        # A rescan (as after unpickling) rebuilds the same table, in the same finishing order.
+        cai._book.invalidate(rescan=True)
+        for got, want in zip(cai.episode_scores(), table, strict=True):
+            np.testing.assert_array_equal(got, want)
+
+
+def test_pickle_of_an_older_layout_is_refused() -> None:
+    buffer = make_buffer()
+    Filler(buffer, lambda k: 3).step(10)
+    state = buffer.__getstate__()
+    del state["_book"]
+    with pytest.raises(ValueError, match="collect it again"):
+        CAIHerReplayBuffer.__new__(CAIHerReplayBuffer).__setstate__(state)
 
 
 def test_rescore_newest_episodes_only() -> None:
