@@ -10,6 +10,8 @@ are what :class:`~sb3_cai.influence.scorer.CAIScorer` runs, without autograd:
   product, derived weights computed once per scoring call and reusable activation buffers.
 - :func:`kl_to_mixture_no_grad`: the ½(U + L) bounds from sums of exponentials whose largest term is known in closed
   form, so that they need no max-shift and no logarithm per pair and dimension.
+- :func:`fill_chunks`: chunks scored side by side on worker threads with one torch thread each, because torch's
+  intra-op threading of the small per-chunk operations scales poorly (docs/performance.md).
 
 ``tests/test_influence_fast.py`` checks both against the reference (float64 to rounding, saturated units, variances
 from 1e-8 to 1e3, D = 1 to 65).
@@ -17,10 +19,13 @@ from 1e-8 to 1e3, D = 1 to 65).
 
 import math
 import queue
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future
 from contextlib import contextmanager
 from functools import partial
 
+import numpy as np
 import torch as th
 from torch import nn
 from torch.nn import functional as F
@@ -28,6 +33,7 @@ from torch.nn.utils import parametrize
 
 from sb3_cai.influence.kl import KLApproximation, kl_to_mixture
 from sb3_cai.influence.model import CAIModel
+from sb3_cai.influence.utils import single_torch_thread_pool
 
 _INPLACE_ACTIVATIONS: dict[type[nn.Module], Callable[[th.Tensor], th.Tensor]] = {
     nn.Tanh: th.Tensor.tanh_,
@@ -344,3 +350,49 @@ def kl_to_mixture_no_grad(mean: th.Tensor, var: th.Tensor, approx: KLApproximati
     if approx == "lower":
         return lower
     return upper.add_(lower).mul_(0.5)
+
+
+# Chunks in flight per worker thread in fill_chunks (bounds the memory of the inputs made ahead).
+_CHUNKS_IN_FLIGHT_PER_WORKER = 2
+
+
+def fill_chunks(
+    out: np.ndarray,
+    bounds: Sequence[tuple[int, int]],
+    inputs: Callable[[int, int], tuple[th.Tensor, th.Tensor]],
+    evaluate: Callable[[th.Tensor, th.Tensor], np.ndarray],
+    n_threads: int,
+) -> None:
+    """
+    Write ``evaluate(*inputs(start, stop))`` to ``out[start:stop]`` for every chunk of ``bounds``.
+
+    ``inputs`` always runs in the calling thread, in chunk order (so random draws in it do not depend on the number of
+    threads); with ``n_threads > 1`` each ``evaluate`` runs on one of ``n_threads`` worker threads with one torch thread
+    each, with a bounded number of chunks in flight. An error in a worker reaches the caller; the chunks not started
+    then are cancelled, and the process's torch thread setting is the same afterwards as before.
+
+    :param out: The array to fill.
+    :param bounds: ``(start, stop)`` of each chunk.
+    :param inputs: Makes a chunk's inputs.
+    :param evaluate: Computes a chunk's result (enters ``torch.inference_mode`` itself where wanted: it is per thread).
+    :param n_threads: Worker threads; ``1`` evaluates every chunk in the calling thread.
+    """
+    if n_threads <= 1:
+        for start, stop in bounds:
+            out[start:stop] = evaluate(*inputs(start, stop))
+        return
+    pending: deque[tuple[int, int, Future[np.ndarray]]] = deque()
+    with single_torch_thread_pool(n_threads) as pool:
+        try:
+            for start, stop in bounds:
+                pending.append((start, stop, pool.submit(evaluate, *inputs(start, stop))))
+                if len(pending) >= _CHUNKS_IN_FLIGHT_PER_WORKER * n_threads:
+                    first, last, future = pending.popleft()
+                    out[first:last] = future.result()
+            while pending:
+                first, last, future = pending.popleft()
+                out[first:last] = future.result()
+        except BaseException:
+            for _, _, future in pending:
+                future.cancel()
+            raise

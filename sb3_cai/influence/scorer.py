@@ -1,8 +1,6 @@
 """From raw observations to CAI scores: sample actions, query the forward model in one batched pass, estimate the KL."""
 
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future
 
 import numpy as np
 import torch as th
@@ -10,18 +8,16 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn.utils import parametrize
 
-from sb3_cai.influence.fast import BatchedForward, kl_to_mixture_no_grad
+from sb3_cai.influence.fast import BatchedForward, fill_chunks, kl_to_mixture_no_grad
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy
 from sb3_cai.influence.model import CAIModel
-from sb3_cai.influence.utils import module_mode, single_torch_thread_pool
+from sb3_cai.influence.utils import module_mode
 
 # Rows (state, action pairs) per forward pass when chunk_size is None. On a CPU, ~2,048 rows keep each layer's
 # activations (2,048 × 256 floats = 2 MiB) and the (chunk, K, K) KL terms in cache, which measured faster than larger
 # chunks (docs/performance.md); a GPU wants large batches. Either way the memory stays bounded (tens of MiB).
 AUTO_CHUNK_ROWS = {"cpu": 2_048, "cuda": 262_144}
 _DEFAULT_CHUNK_ROWS = 2_048
-# Chunks in flight per worker thread when scoring on several CPU threads (bounds the memory of sampled actions).
-_CHUNKS_IN_FLIGHT_PER_WORKER = 2
 
 
 def _check_box(action_space: spaces.Space) -> spaces.Box:
@@ -248,40 +244,10 @@ class CAIScorer:
                     raise ValueError("CAI computation produced non-finite values; check the model and the observations")
                 return result.cpu().numpy()
 
-        n_threads = min(self.n_threads, len(bounds))
         weights_cached = self._batched.weights_cached() if self._batched is not None else parametrize.cached()
         with module_mode(self.model, False), weights_cached:
-            if n_threads <= 1:
-                for start, stop in bounds:
-                    out[start:stop] = evaluate(*inputs(start, stop))
-            else:
-                self._map_chunks_threaded(bounds, inputs, evaluate, out, n_threads)
+            fill_chunks(out, bounds, inputs, evaluate, n_threads=min(self.n_threads, len(bounds)))
         return out
-
-    @staticmethod
-    def _map_chunks_threaded(
-        bounds: list[tuple[int, int]],
-        inputs: Callable[[int, int], tuple[th.Tensor, th.Tensor]],
-        evaluate: Callable[[th.Tensor, th.Tensor], np.ndarray],
-        out: np.ndarray,
-        n_threads: int,
-    ) -> None:
-        """Score chunks on ``n_threads`` worker threads with one torch thread each; a bounded number in flight."""
-        pending: deque[tuple[int, int, Future[np.ndarray]]] = deque()
-        with single_torch_thread_pool(n_threads) as pool:
-            try:
-                for start, stop in bounds:
-                    pending.append((start, stop, pool.submit(evaluate, *inputs(start, stop))))
-                    if len(pending) >= _CHUNKS_IN_FLIGHT_PER_WORKER * n_threads:
-                        first, last, future = pending.popleft()
-                        out[first:last] = future.result()
-                while pending:
-                    first, last, future = pending.popleft()
-                    out[first:last] = future.result()
-            except BaseException:
-                for _, _, future in pending:
-                    future.cancel()
-                raise
 
     def _forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """The model's ``(mean, var)`` for K actions per state, each of shape (N, K, D)."""
