@@ -1,9 +1,9 @@
 """The fast paths of scoring: the same numbers as the reference in :mod:`~sb3_cai.influence.model` and
 :mod:`~sb3_cai.influence.kl`, up to rounding, in fewer and cheaper operations.
 
-Scoring a replay buffer queries the forward model for ``K`` actions per state and then takes the KL estimate of every
-state's ``K × K`` pairs, which on a CPU is the largest cost of a CAI run after the agent itself. The two pieces here
-are what :class:`~sb3_cai.influence.scorer.CAIScorer` runs, without autograd:
+Scoring queries the forward model for ``K`` actions per state and takes the KL estimate over every state's ``K × K``
+pairs, and the whole replay buffer is rescored after every model round. These are the pieces that
+:class:`~sb3_cai.influence.scorer.CAIScorer` runs, without autograd:
 
 - :class:`BatchedForward`: ``CAIModel.forward`` on each observation repeated ``K`` times, computed with the
   observation's share of the first layer once per observation, a Tanh network in its sigmoid form, both heads in one
@@ -13,8 +13,8 @@ are what :class:`~sb3_cai.influence.scorer.CAIScorer` runs, without autograd:
 - :func:`fill_chunks`: chunks scored side by side on worker threads with one torch thread each, because torch's
   intra-op threading of the small per-chunk operations scales poorly (docs/performance.md).
 
-``tests/test_influence_fast.py`` checks both against the reference (float64 to rounding, saturated units, variances
-from 1e-8 to 1e3, D = 1 to 65).
+``tests/test_influence_fast.py`` checks the first two against the reference (float64 to rounding, saturated units,
+variances from 1e-8 to 1e3, D = 1 to 65).
 """
 
 import math
