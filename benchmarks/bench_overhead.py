@@ -138,11 +138,10 @@ def run_arm(arm: str, sizes: Sizes, seed: int) -> dict[str, Any]:
         fast = arm == "cai-fast"
         training = CAIModelTrainingCallback(
             schedule=sizes.schedule,
-            model_kwargs=dict(hidden_sizes=sizes.model_arch),
-            target_scale=50.0,
-            early_stopping=fast,
-            validation_every=sizes.validation_every,
-            validation_size=sizes.validation_size,
+            model_kwargs=dict(hidden_sizes=sizes.model_arch, target_scale=50.0),
+            round_settings=dict(
+                early_stopping=fast, validation_every=sizes.validation_every, validation_size=sizes.validation_size
+            ),
             rescore_newest_only=sizes.rescore_newest if fast else None,
             full_rescore_every=sizes.full_rescore_every,
             device="cpu",

@@ -40,8 +40,9 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
+from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import CAIModelTrainingCallback
+from sb3_cai.episodes import episode_cells
 from sb3_cai.influence import buffer_data
 from sb3_cai.schedule import CAITrainingSchedule
 
@@ -144,12 +145,8 @@ def run(episodes: int, smoke: bool, seed: int = 0) -> dict[str, Any]:
     def trainer(model_seed: int, early: bool) -> CAIModelTrainingCallback:
         return CAIModelTrainingCallback(
             schedule=schedule,
-            model_kwargs=dict(hidden_sizes=model_arch),
-            target_scale=50.0,
-            early_stopping=early,
-            validation_every=validation[0],
-            validation_size=validation[1],
-            log_histograms=False,
+            model_kwargs=dict(hidden_sizes=model_arch, target_scale=50.0),
+            round_settings=dict(early_stopping=early, validation_every=validation[0], validation_size=validation[1]),
             device="cpu",
             seed=model_seed,
         )

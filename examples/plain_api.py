@@ -95,9 +95,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     training = CAIModelTrainingCallback(
         schedule=schedule,
-        model_kwargs=dict(hidden_sizes=(32, 32) if smoke else (128, 128, 128)),
-        target_scale=1.0,  # 1D-Slide: Δ object position as it is (Fetch: 50)
-        n_actions=8 if smoke else 32,
+        # target_scale 1 on 1D-Slide: Δ object position as it is (Fetch: 50)
+        model_kwargs=dict(hidden_sizes=(32, 32) if smoke else (128, 128, 128), target_scale=1.0),
+        scorer_kwargs=dict(n_actions=8 if smoke else 32),
         seed=args.seed,
     )
     exploration = ActiveExplorationCallback(eps=0.3, n_candidates=8 if smoke else 32, seed=args.seed)

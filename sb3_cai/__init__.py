@@ -14,6 +14,7 @@ _PUBLIC_NAMES = {
     "CAIBonusWrapper": "sb3_cai.wrappers",
     "CAIModelTrainingCallback": "sb3_cai.callbacks",
     "ActiveExplorationCallback": "sb3_cai.callbacks",
+    "CAIDiagnosticsCallback": "sb3_cai.callbacks",
     "RegularizedDDPG": "sb3_cai.ddpg",
 }
 

@@ -1,8 +1,11 @@
-"""SB3 callbacks that run CAI inside ``learn()``: model training and rescoring, and active action selection.
+"""SB3 callbacks that run CAI inside ``learn()``: model rounds and rescoring, diagnostics, and active action selection.
 
-- :class:`CAIModelTrainingCallback` owns the forward model, its trainer and the scorer; it trains the model from the
-  replay buffer on the paper's schedule (:class:`~sb3_cai.schedule.CAITrainingSchedule`), rescores the buffer after
-  each round, hands the scorer to the buffer (new episodes are scored when stored) and logs ``cai/*`` metrics.
+- :class:`CAIModelTrainingCallback` holds the forward model, its trainer and the scorer; it reads the schedule
+  (:class:`~sb3_cai.schedule.CAITrainingSchedule`), asks the trainer for a round
+  (:meth:`~sb3_cai.influence.trainer.CAIModelTrainer.train_round`), rescores the buffer, hands the scorer to the
+  buffer (new episodes are scored when stored) and logs ``cai/*`` metrics.
+- :class:`CAIDiagnosticsCallback` (optional) adds what is not needed to train: the online ROC-AUC / AP against
+  ground-truth labels, score and priority histograms and what the replay is made of.
 - :class:`ActiveExplorationCallback` executes, with probability ε per env, the candidate action with the largest
   per-action CAI contribution (and optionally a uniform random action with its own ε), through an instance-level
   hook that ``model.save()`` never sees (:mod:`sb3_cai.exploration`).
@@ -11,7 +14,6 @@ Both work with their defaults in one list, ``callback=[CAIModelTrainingCallback(
 the exploration callback finds the scorer on ``model.replay_buffer.score_fn`` once the first round has attached it.
 """
 
-import copy
 import json
 import os
 import time
@@ -24,20 +26,20 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_cai.buffers import CAIHerReplayBuffer, episode_cells
+from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.config import CAISettings
 from sb3_cai.exploration import SampleActionHook
-from sb3_cai.influence import buffer_data
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
-from sb3_cai.influence.trainer import CAIModelTrainer
+from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.random_state import generator_state, own_generator, set_generator_state
 from sb3_cai.replay_diagnostics import replay_diagnostics
 from sb3_cai.schedule import CAITrainingSchedule
 
-__all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIModelTrainingCallback"]
+__all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIDiagnosticsCallback", "CAIModelTrainingCallback"]
 
 #: Version of the file written by :meth:`CAIModelTrainingCallback.save`.
-_STATE_FORMAT = 1
+_STATE_FORMAT = 2
 
 
 @runtime_checkable
@@ -71,58 +73,33 @@ class CAIModelTrainingCallback(BaseCallback):
 
     Episodes are counted over all envs from ``dones`` in ``_on_step``; a round fires in ``_on_rollout_end`` (after SB3
     stored the rollout's transitions, before the agent's ``train()``), so the episode that triggered it is in the buffer.
-    After the first round the scorer is attached to the buffer (``buffer.set_score_fn``): new episodes are then scored
-    when stored, and :class:`ActiveExplorationCallback` finds it there. Before it, the buffer samples uniformly.
+    The round itself is the trainer's (:meth:`~sb3_cai.influence.trainer.CAIModelTrainer.train_round`: minibatch mix,
+    early stopping, restoring the best weights). After the first round the scorer is attached to the buffer
+    (``buffer.set_score_fn``): new episodes are then scored when stored, and :class:`ActiveExplorationCallback` finds it
+    there. Before it, the buffer samples uniformly.
 
     Logged under ``cai/`` (SB3 logger, so TensorBoard shows them): ``model_nll``, ``model_mse`` (train),
     ``val_nll``/``val_mse`` (with early stopping), ``last_val_nll``/``kept_batches``/``model_unchanged`` (with
-    ``restore_best``), ``n_batches``, ``round``, ``episodes``, ``train_seconds``,
-    ``rescore_seconds``, ``n_rescored``, ``score_mean``/``score_p50``/``score_p90``/``score_p99``/``score_max``,
-    ``priority_top1pct_share`` (sampling mass of the top 1 % episodes), ``roc_auc``/``average_precision`` (where infos
-    carry ``label_key``), and TensorBoard histograms ``score_hist``/``priority_hist``.
+    ``restore_best``), ``n_batches``, ``round``, ``episodes``, ``train_seconds``, ``rescore_seconds``, ``n_rescored``,
+    ``score_mean``/``score_p50``/``score_p90``/``score_p99``/``score_max`` and ``priority_top1pct_share`` (sampling
+    mass of the top 1 % episodes). :class:`CAIDiagnosticsCallback` adds more.
 
     :param cai_model: forward model to train; built from the env when ``None`` (``model`` is SB3's algorithm here)
-    :param scorer: scorer over ``cai_model``; built when ``None`` (``n_actions`` uniform candidates)
+    :param scorer: scorer over ``cai_model``; built when ``None`` (``scorer_kwargs``)
     :param trainer: trainer of ``cai_model``; built when ``None`` (``trainer_kwargs``)
     :param schedule: when and how much to train; the paper's when ``None``; a dict is read with
         :meth:`CAITrainingSchedule.from_dict` (the form rl-zoo3 and YAML files pass)
-    :param model_kwargs: architecture arguments of a built :class:`~sb3_cai.influence.model.CAIModel`
-        (``hidden_sizes``, ``activation``, ...)
-    :param target_scale: factor on Δ achieved goal (50 on Fetch, 1 on 1D-Slide), for a built model
-    :param n_actions: K, candidates per state in the CAI estimate of a built scorer
-    :param learning_rate: Adam learning rate of a built trainer (8e-4, the paper's)
-    :param trainer_kwargs: other arguments of a built :class:`~sb3_cai.influence.trainer.CAIModelTrainer`
-        (``betas``, ...); the minibatch size comes from the schedule
-    :param early_stopping: stop a round early when the validation NLL (on ``validation_size`` transitions of
-        held-out episodes, evaluated every ``validation_every`` minibatches) has not improved by ``min_delta`` for
-        ``patience`` checks. Off by default (the paper trains the full round); see ``docs/performance.md``
-    :param validation_size: transitions in the validation slice
-    :param validation_every: minibatches between validation checks
-    :param validate_first: with early stopping, also evaluate the validation NLL before a round's first minibatch
-        and count the first check against it, so that a round whose (warm-started) model is already as good as it
-        gets stops after ``patience`` checks instead of ``patience + 1`` (without it, the first check always improves
-        on "no value yet")
-    :param patience: checks without improvement before stopping
-    :param restore_best: with early stopping, end a round with the weights (and BatchNorm statistics) of its best
-        validation check instead of the last ones. With ``validate_first`` the best can be the model before the round:
-        the round then leaves the model unchanged and the buffer is not rescored (its scores are that model's
-        already; the round's ``model_unchanged`` metric is 1). Off by default (the runs measured before kept the last
-        weights)
-    :param min_delta: improvement of the validation NLL that counts
-    :param holdout_every: with early stopping, every ``holdout_every``-th finished episode is held out of training
-        (for good, so that the validation NLL measures generalization); 20 keeps 5 % of the data aside
+    :param model_kwargs: arguments of a built :class:`~sb3_cai.influence.model.CAIModel` (``hidden_sizes``,
+        ``activation``, ``target_scale``, ...)
+    :param scorer_kwargs: arguments of a built :class:`~sb3_cai.influence.scorer.CAIScorer` (``n_actions``, ...)
+    :param trainer_kwargs: arguments of a built :class:`~sb3_cai.influence.trainer.CAIModelTrainer` (``lr``,
+        ``precision``, ``fused``, ...); the minibatch size comes from the schedule
+    :param round_settings: early stopping and what a round keeps (:class:`~sb3_cai.influence.trainer.RoundSettings`
+        or a dict of its fields); ``None``: the full rounds of the paper
     :param rescore_newest_only: rescore only the newest this many episodes after a round, except every
         ``full_rescore_every`` episodes (and on the first round) when the whole buffer is rescored; ``None``: always
         rescore everything (the paper). The supplementary reports newest 1,000 / full every 1,000 at small loss
     :param full_rescore_every: episodes between full rescores when ``rescore_newest_only`` is set
-    :param label_key: info key of a ground-truth "agent has influence in s_t" label for the online ROC-AUC
-    :param label_window: how many recent labelled states are kept and scored after each round
-    :param log_histograms: record score and priority histograms (TensorBoard only)
-    :param moved_threshold: after each round also log what the replay is made of
-        (:func:`~sb3_cai.replay_diagnostics.replay_diagnostics`): ``replay_goal_moved_share`` (expected share of
-        sampled steps in which the achieved goal moved by at least this much), ``goal_moved_share`` (the same for
-        uniform replay), ``replay_goal_moved_enrichment`` (their ratio) and ``replay_mean_age`` (steps since the
-        sampled transitions' episodes started); ``None`` switches it off
     :param device: torch device of a built model/scorer/trainer (``None``: theirs)
     :param seed: seed of a built scorer and trainer
     :param verbose: 1 prints one line per round
@@ -135,24 +112,11 @@ class CAIModelTrainingCallback(BaseCallback):
         trainer: CAIModelTrainer | None = None,
         schedule: CAITrainingSchedule | dict[str, Any] | None = None,
         model_kwargs: dict[str, Any] | None = None,
-        target_scale: float = 1.0,
-        n_actions: int = 32,
-        learning_rate: float = 8e-4,
+        scorer_kwargs: dict[str, Any] | None = None,
         trainer_kwargs: dict[str, Any] | None = None,
-        early_stopping: bool = False,
-        validation_size: int = 5_000,
-        validation_every: int = 1_000,
-        validate_first: bool = False,
-        patience: int = 2,
-        restore_best: bool = False,
-        min_delta: float = 0.01,
-        holdout_every: int = 20,
-        rescore_newest_only: int | None = None,
+        round_settings: RoundSettings | dict[str, Any] | None = None,
+        rescore_newest_only: int | None = CAISettings.rescore_newest_only,
         full_rescore_every: int = 1_000,
-        label_key: str = "has_influence",
-        label_window: int = 10_000,
-        log_histograms: bool = True,
-        moved_threshold: float | None = 1e-3,
         device: str | th.device | None = None,
         seed: int | None = None,
         verbose: int = 0,
@@ -169,28 +133,13 @@ class CAIModelTrainingCallback(BaseCallback):
             schedule = CAITrainingSchedule.from_dict(schedule)
         self.schedule = schedule if schedule is not None else CAITrainingSchedule.paper()
         self.model_kwargs = dict(model_kwargs or {})
-        self.target_scale = float(target_scale)
-        self.n_actions = int(n_actions)
-        self.learning_rate = float(learning_rate)
+        self.scorer_kwargs = dict(scorer_kwargs or {})
         self.trainer_kwargs = dict(trainer_kwargs or {})
-        self.early_stopping = early_stopping
-        self.validation_size = int(validation_size)
-        self.validation_every = int(validation_every)
-        self.validate_first = bool(validate_first)
-        self.patience = int(patience)
-        self.restore_best = bool(restore_best)
-        self.min_delta = float(min_delta)
-        if holdout_every < 2:
-            raise ValueError(f"holdout_every must be >= 2, got {holdout_every}")
-        self.holdout_every = int(holdout_every)
-        self._rng = np.random.default_rng(seed)
+        if isinstance(round_settings, dict):
+            round_settings = RoundSettings(**round_settings)
+        self.round_settings = round_settings if round_settings is not None else RoundSettings()
         self.rescore_newest_only = rescore_newest_only
         self.full_rescore_every = int(full_rescore_every)
-        self.label_key = label_key
-        self.log_histograms = log_histograms
-        if moved_threshold is not None and not (np.isfinite(moved_threshold) and moved_threshold > 0):
-            raise ValueError(f"moved_threshold must be a finite distance > 0 or None, got {moved_threshold!r}")
-        self.moved_threshold = moved_threshold
         self.device = device
         self.seed = seed
 
@@ -210,8 +159,6 @@ class CAIModelTrainingCallback(BaseCallback):
         self._episodes_at_last_check = 0
         self._pending_optimizer_state: dict[str, Any] | None = None
         self._pending_rng_states: dict[str, Any] = {}
-        self._labelled_obs: deque[np.ndarray] = deque(maxlen=label_window)
-        self._labels: deque[bool] = deque(maxlen=label_window)
 
     # ------------------------------------------------------------------ setup
 
@@ -245,8 +192,7 @@ class CAIModelTrainingCallback(BaseCallback):
         """Create whatever of model, scorer and trainer is missing (called on ``learn()``; needs ``self.model``)."""
         obs_dim, action_dim, target_dim = self._check_spaces()
         if self.cai_model is None:
-            kwargs = {"target_scale": self.target_scale, **self.model_kwargs}
-            self.cai_model = CAIModel(obs_dim, action_dim, target_dim, **kwargs)
+            self.cai_model = CAIModel(obs_dim, action_dim, target_dim, **self.model_kwargs)
             if self.device is not None:
                 self.cai_model.to(self.device)
         dims = (self.cai_model.obs_dim, self.cai_model.action_dim, self.cai_model.target_dim)
@@ -258,9 +204,9 @@ class CAIModelTrainingCallback(BaseCallback):
         if self.scorer is None:
             # Candidates live in the buffer's scaled action space, the space the model is trained on.
             unit_box = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
-            self.scorer = CAIScorer(self.cai_model, unit_box, n_actions=self.n_actions, seed=self.seed, device=self.device)
+            self.scorer = CAIScorer(self.cai_model, unit_box, seed=self.seed, device=self.device, **self.scorer_kwargs)
         if self.trainer is None:
-            kwargs = {"lr": self.learning_rate, "batch_size": self.schedule.batch_size, **self.trainer_kwargs}
+            kwargs = {"batch_size": self.schedule.batch_size, **self.trainer_kwargs}
             self.trainer = CAIModelTrainer(self.cai_model, device=self.device, seed=self.seed, **kwargs)
             if self._pending_optimizer_state is not None:
                 self.trainer.load_optimizer_state(self._pending_optimizer_state)
@@ -270,12 +216,15 @@ class CAIModelTrainingCallback(BaseCallback):
                 set_generator_state(rng, self._pending_rng_states.pop(name))
 
     def _generators(self) -> dict[str, np.random.Generator]:
-        """The callback's own generator and those of its scorer and trainer (where they have one)."""
-        generators = {"callback": self._rng}
+        """The generators of the scorer and the trainer (where they have them)."""
+        generators: dict[str, np.random.Generator] = {}
         for name, owner in (("scorer", self.scorer), ("trainer", self.trainer)):
             rng = own_generator(owner)
             if rng is not None:
                 generators[name] = rng
+        pool_rng = getattr(self.trainer, "pool_rng", None)
+        if isinstance(pool_rng, np.random.Generator):
+            generators["trainer_pool"] = pool_rng
         return generators
 
     def _init_callback(self) -> None:
@@ -293,20 +242,10 @@ class CAIModelTrainingCallback(BaseCallback):
             if buffer.n_episodes > 0 and not buffer.has_scores:
                 self._timed_rescore(full=True)
 
-    # ------------------------------------------------------------------ per step
-
     def _on_step(self) -> bool:
         dones = self.locals.get("dones")
         if dones is not None:
             self.n_episodes += int(np.sum(dones))
-        infos = self.locals.get("infos")
-        if infos and any(self.label_key in info for info in infos):
-            # Still the step's start state: SB3 updates _last_obs after on_step (in _store_transition).
-            obs = _raw_observation(self.model)  # type: ignore[arg-type]
-            for i, info in enumerate(infos):
-                if self.label_key in info:
-                    self._labelled_obs.append(obs[i].copy())
-                    self._labels.append(bool(info[self.label_key]))
         return True
 
     def _on_rollout_end(self) -> None:
@@ -328,10 +267,15 @@ class CAIModelTrainingCallback(BaseCallback):
         n_batches = self.schedule.n_batches(episode_index)
         if n_batches == 0:
             return {}
-        recent_fraction = self.schedule.recent_fraction(episode_index)
         buffer = self.buffer
         start = time.perf_counter()
-        fit = self._fit(buffer, n_batches, recent_fraction)
+        fit = self.trainer.train_round(
+            buffer,
+            n_batches,
+            recent_fraction=self.schedule.recent_fraction(episode_index),
+            recent_episodes=self.schedule.recent_episodes,
+            settings=self.round_settings,
+        )
         train_seconds = time.perf_counter() - start
         self.train_seconds += train_seconds
         self.n_rounds += 1
@@ -352,9 +296,8 @@ class CAIModelTrainingCallback(BaseCallback):
             "rescore_seconds": rescore_seconds,
             "n_rescored": float(n_rescored),
             **{k: float(v) for k, v in fit.items()},
+            **{key: float(value) for key, value in buffer.score_stats().items() if np.isfinite(value)},
         }
-        metrics.update(self._score_metrics(buffer))
-        metrics.update(self._label_metrics())
         self.last_round_metrics = metrics
         for key, value in metrics.items():
             self.logger.record(f"cai/{key}", value)
@@ -362,96 +305,6 @@ class CAIModelTrainingCallback(BaseCallback):
             print(
                 f"CAI round {self.n_rounds} at episode {episode_index}: {fit.get('n_batches', n_batches):.0f} batches, "
                 f"nll {metrics.get('model_nll', float('nan')):.3f}, train {train_seconds:.1f}s, rescore {rescore_seconds:.1f}s"
-            )
-        return metrics
-
-    def _fit(self, buffer: CAIHerReplayBuffer, n_batches: int, recent_fraction: float) -> dict[str, float]:
-        assert self.trainer is not None
-        if not self.early_stopping:
-            result = self.trainer.fit_replay_buffer(
-                buffer,
-                n_batches,
-                batch_size=self.schedule.batch_size,
-                recent_fraction=recent_fraction,
-                recent_episodes=self.schedule.recent_episodes,
-            )
-            return {"model_nll": result["nll"], "model_mse": result["mse"], "n_batches": float(n_batches)}
-        return self._fit_early_stopping(buffer, n_batches, recent_fraction)
-
-    def _fit_early_stopping(self, buffer: CAIHerReplayBuffer, n_batches: int, recent_fraction: float) -> dict[str, float]:
-        """
-        Train in chunks of ``validation_every`` minibatches and stop once the NLL on held-out episodes stops improving.
-
-        Held-out episodes are those whose finishing number is a multiple of ``holdout_every`` (stable across rounds, so
-        they are never trained on); the newest ``validation_size`` of their transitions form the validation slice.
-        Minibatches keep the schedule's mixture (``recent_fraction`` from the newest ``recent_episodes`` episodes):
-        each chunk's ``validation_every × batch_size`` indices are drawn from it and the trainer resamples minibatches
-        uniformly from that draw, so every sample still follows the mixture.
-        """
-        assert self.trainer is not None
-        table = buffer.episode_scores()  # oldest first
-        held_out = table.episode_ids % self.holdout_every == 0
-        if held_out.all() or not held_out.any():
-            held_out = np.zeros_like(held_out)
-            held_out[-1] = len(held_out) > 1  # fall back to the newest episode when the rule selects none / all
-        rows, envs = episode_cells(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
-        episode_of = np.repeat(np.arange(len(table.lengths)), table.lengths)
-        obs, actions, delta = buffer_data.gather_transitions(buffer, rows, envs)
-        val_mask = held_out[episode_of]
-        val_positions = np.flatnonzero(val_mask)[-self.validation_size :]
-        train_positions = np.flatnonzero(~val_mask)
-        # The recent pool: training transitions of the newest `recent_episodes` episodes (the table is oldest first).
-        recent_cut = max(len(table.lengths) - self.schedule.recent_episodes, 0)
-        recent_positions = train_positions[episode_of[train_positions] >= recent_cut]
-        val = (obs[val_positions], actions[val_positions], delta[val_positions])
-
-        batch = self.trainer.batch_size
-        n_recent = round(recent_fraction * batch) if len(recent_positions) > 0 else 0
-        best, bad_checks, done = np.inf, 0, 0
-        result: dict[str, float] = {}
-        val_result: dict[str, float] = {}
-        best_val: dict[str, float] = {}
-        best_state: dict[str, th.Tensor] | None = None
-        best_done = -1  # minibatches behind the best check (0: the model before the round); -1: no check yet
-        if self.validate_first:
-            val_result = best_val = self.trainer.evaluate(*val)
-            best, best_done = val_result["nll"], 0
-            if self.restore_best:
-                best_state = copy.deepcopy(self.trainer.model.state_dict())
-        while done < n_batches:
-            chunk = min(self.validation_every, n_batches - done)
-            size = chunk * batch
-            picks = [train_positions[self._rng.integers(0, len(train_positions), size=size - chunk * n_recent)]]
-            if n_recent > 0:
-                picks.append(recent_positions[self._rng.integers(0, len(recent_positions), size=chunk * n_recent)])
-            index = np.concatenate(picks)
-            result = self.trainer.fit(obs[index], actions[index], delta[index], chunk)
-            done += chunk
-            val_result = self.trainer.evaluate(*val)
-            if val_result["nll"] < best - self.min_delta:
-                best, bad_checks, best_val, best_done = val_result["nll"], 0, val_result, done
-                if self.restore_best:
-                    best_state = copy.deepcopy(self.trainer.model.state_dict())
-            else:
-                bad_checks += 1
-                if bad_checks >= self.patience:
-                    break
-        metrics = {
-            "model_nll": result["nll"],
-            "model_mse": result["mse"],
-            "val_nll": val_result["nll"],
-            "val_mse": val_result["mse"],
-            "n_batches": float(done),
-        }
-        if self.restore_best and best_state is not None:
-            if best_done != done:
-                self.trainer.model.load_state_dict(best_state)
-            metrics.update(
-                val_nll=best_val["nll"],
-                val_mse=best_val["mse"],
-                last_val_nll=val_result["nll"],
-                kept_batches=float(best_done),
-                model_unchanged=float(best_done == 0),
             )
         return metrics
 
@@ -468,54 +321,15 @@ class CAIModelTrainingCallback(BaseCallback):
         self.rescored_transitions += int(n)
         return int(n), seconds
 
-    def _score_metrics(self, buffer: CAIHerReplayBuffer) -> dict[str, float]:
-        metrics = {key: float(value) for key, value in buffer.score_stats().items() if np.isfinite(value)}
-        if self.moved_threshold is not None and buffer.n_episodes > 0:
-            replay = replay_diagnostics(buffer, self.moved_threshold, with_scores=False)
-            metrics["goal_moved_share"] = replay.moved_step_share
-            metrics["replay_goal_moved_share"] = replay.replay_moved_step_share
-            if np.isfinite(replay.enrichment):
-                metrics["replay_goal_moved_enrichment"] = replay.enrichment
-            metrics["replay_mean_age"] = replay.replay_mean_age
-        if self.log_histograms:
-            exclude = ("stdout", "log", "json", "csv")
-            scores = np.asarray(buffer.transition_scores)[buffer.ep_length > 0]
-            scores = scores[np.isfinite(scores)]
-            if scores.size > 0:
-                self.logger.record("cai/score_hist", th.as_tensor(scores), exclude=exclude)
-            priorities = np.asarray(buffer.episode_priorities())
-            if priorities.size > 0:
-                self.logger.record("cai/priority_hist", th.as_tensor(np.array(priorities)), exclude=exclude)
-        return metrics
-
-    def _label_metrics(self) -> dict[str, float]:
-        labels = np.asarray(self._labels, dtype=bool)
-        if labels.size == 0 or labels.all() or not labels.any():
-            return {}  # ROC-AUC and AP need both classes
-        from sklearn.metrics import average_precision_score, roc_auc_score
-
-        assert self.scorer is not None
-        # A diagnostic must not change what training draws: the scorer's generator is put back afterwards.
-        rng = own_generator(self.scorer)
-        saved = generator_state(rng) if rng is not None else None
-        scores = np.asarray(self.scorer(np.stack(self._labelled_obs)), dtype=np.float64)
-        if rng is not None and saved is not None:
-            set_generator_state(rng, saved)
-        return {
-            "roc_auc": float(roc_auc_score(labels, scores)),
-            "average_precision": float(average_precision_score(labels, scores)),
-        }
-
     # ------------------------------------------------------------------ persistence
 
     def save(self, path: str | os.PathLike) -> None:
         """
         Write what resuming needs next to the SB3 zip (e.g. ``run/model.zip`` + ``run/cai_model.pt``): the model's
         constructor arguments and weights (BatchNorm statistics included), the optimizer state, the schedule and the
-        position in it (episode counter, rounds, last full rescore), the states of the callback's, the scorer's and
-        the trainer's own generators, so that a resumed run draws the same candidates and minibatches as an
-        uninterrupted one, and the window of labelled states of the ROC-AUC / AP diagnostics. The replay buffer (with
-        its scores) is saved by SB3's ``model.save_replay_buffer``.
+        position in it (episode counter, rounds, last full rescore) and the states of the scorer's and the trainer's
+        generators, so that a resumed run draws the same candidates and minibatches as an uninterrupted one. The
+        replay buffer (with its scores) is saved by SB3's ``model.save_replay_buffer``.
 
         :param path: file to write (``torch.save`` format, loadable with ``weights_only=True``)
         """
@@ -537,9 +351,6 @@ class CAIModelTrainingCallback(BaseCallback):
             },
             # JSON: the bit-generator states hold 128-bit integers, which weights_only loading does not accept.
             "rng_states": json.dumps({name: generator_state(rng) for name, rng in self._generators().items()}),
-            # The window of labelled states that the ROC-AUC / AP diagnostics score after each round.
-            "labelled_obs": th.from_numpy(np.stack(self._labelled_obs)) if self._labelled_obs else th.empty(0),
-            "labels": th.tensor(list(self._labels), dtype=th.bool),
         }
         th.save(state, path)
 
@@ -562,15 +373,7 @@ class CAIModelTrainingCallback(BaseCallback):
             model.to(self.device)
         self.cai_model, self.scorer, self.trainer = model, None, None
         self._pending_optimizer_state = state["optimizer_state"]
-        # Files written before the generators were saved have none: those generators keep their seeded state.
-        self._pending_rng_states = json.loads(state["rng_states"]) if "rng_states" in state else {}
-        if "callback" in self._pending_rng_states:
-            set_generator_state(self._rng, self._pending_rng_states.pop("callback"))
-        self._labelled_obs.clear()
-        self._labels.clear()
-        if "labels" in state and len(state["labels"]) > 0:
-            self._labelled_obs.extend(state["labelled_obs"].numpy())
-            self._labels.extend(bool(label) for label in state["labels"].tolist())
+        self._pending_rng_states = json.loads(state["rng_states"])
         if load_schedule:
             self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
         counters = state["counters"]
@@ -581,6 +384,131 @@ class CAIModelTrainingCallback(BaseCallback):
         self.rescore_seconds = float(counters["rescore_seconds"])
         self._episodes_at_last_check = self.n_episodes
         return self
+
+
+class CAIDiagnosticsCallback(BaseCallback):
+    """
+    What a user may want to see of CAI but training does not need, logged under ``cai/`` after each model round of
+    ``training`` (put this callback after it in the list):
+
+    - ``roc_auc`` / ``average_precision`` of the current scorer against a ground-truth "the agent has influence in
+      s_t" label, where infos carry ``label_key`` (e.g. :class:`cai_envs.InfluenceLabelWrapper`), over the newest
+      ``label_window`` labelled states;
+    - TensorBoard histograms ``score_hist`` / ``priority_hist`` (``log_histograms``);
+    - what the replay is made of (:func:`~sb3_cai.replay_diagnostics.replay_diagnostics`): ``replay_goal_moved_share``
+      (expected share of sampled steps in which the achieved goal moved by at least ``moved_threshold``),
+      ``goal_moved_share`` (the same for uniform replay), ``replay_goal_moved_enrichment`` (their ratio) and
+      ``replay_mean_age``.
+
+    None of it changes what training draws: the scorer's generator is put back after scoring the labelled states.
+
+    :param training: the run's model-training callback; ``None``: the one in the same callback list, found on the first
+        step (the form rl-zoo3's callback lists need)
+    :param label_key: info key of the ground-truth label
+    :param label_window: how many recent labelled states are kept and scored after each round
+    :param log_histograms: record score and priority histograms (TensorBoard only)
+    :param moved_threshold: distance that counts as "the achieved goal moved"; ``None`` switches the replay
+        diagnostics off
+    :param verbose: verbosity level
+    """
+
+    def __init__(
+        self,
+        training: CAIModelTrainingCallback | None = None,
+        label_key: str = "has_influence",
+        label_window: int = 10_000,
+        log_histograms: bool = True,
+        moved_threshold: float | None = 1e-3,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if moved_threshold is not None and not (np.isfinite(moved_threshold) and moved_threshold > 0):
+            raise ValueError(f"moved_threshold must be a finite distance > 0 or None, got {moved_threshold!r}")
+        self.training = training
+        self.label_key = label_key
+        self.log_histograms = log_histograms
+        self.moved_threshold = moved_threshold
+        #: Metrics of the last round (the values logged under ``cai/``).
+        self.last_metrics: dict[str, float] = {}
+        self._rounds_seen = 0
+        self._labelled_obs: deque[np.ndarray] = deque(maxlen=label_window)
+        self._labels: deque[bool] = deque(maxlen=label_window)
+
+    def _on_training_start(self) -> None:
+        self._rounds_seen = self.training.n_rounds if self.training is not None else 0
+
+    def _find_training(self) -> CAIModelTrainingCallback:
+        """The model-training callback in the same callback list (SB3 passes the list in the rollout's locals)."""
+        pending = [self.locals.get("callback")]
+        while pending:
+            callback = pending.pop()
+            if isinstance(callback, CAIModelTrainingCallback):
+                return callback
+            pending.extend(getattr(callback, "callbacks", []))
+        raise TypeError(f"{type(self).__name__} needs a CAIModelTrainingCallback in the same callback list (or pass it)")
+
+    def _on_step(self) -> bool:
+        if self.training is None:
+            self.training = self._find_training()
+            self._rounds_seen = self.training.n_rounds
+        infos = self.locals.get("infos")
+        if infos and any(self.label_key in info for info in infos):
+            # Still the step's start state: SB3 updates _last_obs after on_step (in _store_transition).
+            obs = _raw_observation(self.model)  # type: ignore[arg-type]
+            for i, info in enumerate(infos):
+                if self.label_key in info:
+                    self._labelled_obs.append(obs[i].copy())
+                    self._labels.append(bool(info[self.label_key]))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.training is None or self.training.n_rounds == self._rounds_seen:
+            return
+        self._rounds_seen = self.training.n_rounds
+        metrics = {**self._replay_metrics(), **self._label_metrics()}
+        self.last_metrics = metrics
+        for key, value in metrics.items():
+            self.logger.record(f"cai/{key}", value)
+
+    def _replay_metrics(self) -> dict[str, float]:
+        assert self.training is not None
+        buffer = self.training.buffer
+        metrics: dict[str, float] = {}
+        if self.moved_threshold is not None and buffer.n_episodes > 0:
+            replay = replay_diagnostics(buffer, self.moved_threshold, with_scores=False)
+            metrics["goal_moved_share"] = replay.moved_step_share
+            metrics["replay_goal_moved_share"] = replay.replay_moved_step_share
+            if np.isfinite(replay.enrichment):
+                metrics["replay_goal_moved_enrichment"] = replay.enrichment
+            metrics["replay_mean_age"] = replay.replay_mean_age
+        if self.log_histograms:
+            exclude = ("stdout", "log", "json", "csv")
+            scores = np.asarray(buffer.transition_scores)[buffer.ep_length > 0]
+            scores = scores[np.isfinite(scores)]
+            if scores.size > 0:
+                self.logger.record("cai/score_hist", th.as_tensor(scores), exclude=exclude)
+            priorities = np.asarray(buffer.episode_priorities())
+            if priorities.size > 0:
+                self.logger.record("cai/priority_hist", th.as_tensor(np.array(priorities)), exclude=exclude)
+        return metrics
+
+    def _label_metrics(self) -> dict[str, float]:
+        labels = np.asarray(self._labels, dtype=bool)
+        scorer = self.training.scorer if self.training is not None else None
+        if scorer is None or labels.size == 0 or labels.all() or not labels.any():
+            return {}  # ROC-AUC and AP need both classes
+        from sklearn.metrics import average_precision_score, roc_auc_score
+
+        # A diagnostic must not change what training draws: the scorer's generator is put back afterwards.
+        rng = own_generator(scorer)
+        saved = generator_state(rng) if rng is not None else None
+        scores = np.asarray(scorer(np.stack(self._labelled_obs)), dtype=np.float64)
+        if rng is not None and saved is not None:
+            set_generator_state(rng, saved)
+        return {
+            "roc_auc": float(roc_auc_score(labels, scores)),
+            "average_precision": float(average_precision_score(labels, scores)),
+        }
 
 
 class ActiveExplorationCallback(BaseCallback):
@@ -617,7 +545,7 @@ class ActiveExplorationCallback(BaseCallback):
 
     def __init__(
         self,
-        eps: float = 0.3,
+        eps: float = CAISettings.active_eps,
         random_eps: float = 0.0,
         scorer: ActionScorer | None = None,
         n_candidates: int | None = None,

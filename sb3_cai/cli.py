@@ -13,14 +13,8 @@ from typing import Any
 
 import yaml
 
-from sb3_cai.config import Config, ConfigError, RunError, deep_update, load_yaml, parse_overrides
-from sb3_cai.presets import PRESETS, make_config
-
-#: What ``sb3-cai train`` does with no arguments: chosen by measurement to show learning on a laptop CPU in about
-#: 10 minutes (see README).
-DEFAULT_PRESET = "cai-prio"
-DEFAULT_ENV = "OneDSlide-v0"
-DEFAULT_EPISODES = 1_000
+from sb3_cai.config import DEFAULTS, Config, ConfigError, RunError, deep_update, load_yaml, parse_overrides
+from sb3_cai.presets import DEFAULT_RUN, PRESETS, make_config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,12 +42,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
     :param parser: The sub-command parser.
     """
-    parser.add_argument("--preset", default=None, help=f"one of {', '.join(PRESETS)} (default {DEFAULT_PRESET})")
-    parser.add_argument("--env", default=None, help=f"gymnasium id (default {DEFAULT_ENV})")
-    parser.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    parser.add_argument("--preset", default=None, help=f"one of {', '.join(PRESETS)} (default {DEFAULTS['preset']})")
+    parser.add_argument("--env", default=None, help=f"gymnasium id (default {DEFAULTS['env']})")
+    parser.add_argument("--seed", type=int, default=None, help=f"random seed (default {DEFAULTS['seed']})")
     parser.add_argument("--episodes", type=int, default=None, help="training episodes (default: the env's budget)")
     parser.add_argument("--algo", default=None, help="ddpg (default), td3, sac or tqc")
-    parser.add_argument("--n-envs", type=int, default=None, help="parallel training envs (default 1)")
+    parser.add_argument("--n-envs", type=int, default=None, help=f"parallel training envs (default {DEFAULTS['n_envs']})")
     parser.add_argument("--config", action="append", default=[], metavar="YAML", help="YAML file(s) of overrides")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override one value, e.g. agent.learning_rate=3e-4"
@@ -72,11 +66,11 @@ def config_from_args(args: argparse.Namespace) -> Config:
     flags: dict[str, Any] = {"seed": args.seed, "episodes": args.episodes, "algo": args.algo, "n_envs": args.n_envs}
     overrides.update({key: value for key, value in flags.items() if value is not None})
     no_arguments = args.preset is None and args.env is None and args.episodes is None and "episodes" not in overrides
-    preset = args.preset or overrides.pop("preset", None) or DEFAULT_PRESET
-    env_id = args.env or overrides.pop("env", None) or DEFAULT_ENV
+    preset = args.preset or overrides.pop("preset", None)
+    env_id = args.env or overrides.pop("env", None)
     if no_arguments:
         # The no-argument default is a short demonstration run, not the paper's 20,000-episode budget.
-        overrides["episodes"] = DEFAULT_EPISODES
+        overrides = deep_update(DEFAULT_RUN, overrides, strict=False)
     return make_config(preset, env_id, overrides)
 
 

@@ -1,16 +1,23 @@
-"""Run configuration: a nested dictionary of hyperparameters with typed, validated overrides.
+"""The run configuration: one typed schema of every setting and its default, with typed, validated overrides.
 
-The configuration of a run is plain data (so that it can be saved next to the run as YAML and compared between runs).
-Defaults come from :mod:`sb3_cai.presets`; users override any leaf with ``section.key=value`` on the command line or
-with a YAML file of the same shape. Every override is checked against the defaults: an unknown key or a value of the
+A run is described by plain data (a nested dictionary, saved next to the run as ``config.yaml``). Its shape and
+defaults are the frozen dataclasses below, one per section — :class:`RunSettings` with :class:`AgentSettings`,
+:class:`HerSettings`, :class:`CAISettings`, :class:`EvalSettings` and :class:`CheckpointSettings` — and this is the
+only place a default is written down: the CAI components (buffer, bonus wrapper, callbacks, model, trainer,
+schedule) take their signature defaults from these classes, and the presets (:mod:`sb3_cai.presets`) are pure
+override data on top of :data:`DEFAULTS`. Users override any leaf with ``section.key=value`` on the command line or
+with a YAML file of the same shape; every override is checked against the defaults: an unknown key or a value of the
 wrong type is an error that names the key, never a silently ignored setting.
+
+This module imports neither torch nor SB3 (``sb3-cai presets`` and ``sb3-cai config`` stay fast).
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -18,13 +25,270 @@ import yaml
 
 Config = dict[str, Any]
 
+#: Arithmetic of the CAI model's training forward pass: ``"float32"`` (the paper), ``"bfloat16"`` (autocast), or
+#: ``"auto"`` (bfloat16 where the device computes it natively; see :func:`sb3_cai.influence.trainer.resolve_precision`).
+PRECISIONS = ("float32", "bfloat16", "auto")
+
+#: The paper's model-training schedule (spec §3): ``(first_episode, n_minibatches, recent_fraction)`` per phase;
+#: training stops at :attr:`CAISettings.schedule_end`.
+PAPER_SCHEDULE: tuple[tuple[int, int, float], ...] = (
+    (0, 40_000, 0.0),
+    (200, 10_000, 0.0),
+    (1_200, 10_000, 0.25),
+    (5_200, 5_000, 0.25),
+)
+
+
+# ------------------------------------------------------------------------------------------------ rules
+
+
+@dataclass(frozen=True)
+class Rule:
+    """A range or choice rule of one setting; :func:`check_setting` applies it.
+
+    :param ok: whether a value is allowed (``None`` is always allowed where the default is ``None``-able)
+    :param expected: what is allowed, for messages (``"> 0"``, ``"one of ..."``)
+    """
+
+    ok: Callable[[Any], bool]
+    expected: str
+
+
+def setting(default: Any, rule: Rule) -> Any:
+    """A dataclass field with its default and its :class:`Rule` (kept in the field's metadata).
+
+    :param default: the default (immutable: tuples for lists)
+    :param rule: what values are allowed
+    """
+    return field(default=default, metadata={"rule": rule})
+
+
+def _at_least(low: int) -> Rule:
+    return Rule(lambda v: v >= low, f">= {low}")
+
+
+_positive = Rule(lambda v: v > 0, "> 0")
+_probability = Rule(lambda v: 0 <= v <= 1, "in [0, 1]")
+_unit_open_low = Rule(lambda v: 0 < v <= 1, "in (0, 1]")
+
+
+def _one_of(*choices: str, ignore_case: bool = False) -> Rule:
+    def ok(value: Any) -> bool:
+        return isinstance(value, str) and (value.lower() if ignore_case else value) in choices
+
+    return Rule(ok, f"one of {', '.join(choices)}")
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    """``agent``: the SB3 off-policy algorithm, with the paper's DDPG + HER base settings (Table S3).
+
+    :param learning_rate: actor and critic learning rate
+    :param gamma: discount factor
+    :param tau: polyak coefficient of the target networks
+    :param batch_size: minibatch size of the agent's updates
+    :param gradient_steps: updates per collected episode (per episode of every sub-env)
+    :param buffer_size: replay buffer capacity in transitions
+    :param warmup_episodes: episodes of uniform random actions before learning starts
+    :param action_noise_sigma: Gaussian action noise (DDPG, TD3)
+    :param random_eps: probability of a uniform random action per step (the paper's random ε)
+    :param net_arch: hidden layers of actor and critic
+    :param norm_obs: ``VecNormalize`` on observations
+    :param clip_obs: clip of normalized observations
+    :param action_l2_penalty: the paper's actor action L2 penalty (Table S3: 1.0); SB3's DDPG has none, so 0 here
+        and on in the Fetch env settings; any value > 0 trains :class:`~sb3_cai.ddpg.RegularizedDDPG`
+    :param q_target_clip: ``null``, ``"sparse"`` (= ``[-1/(1-γ), 0]``, the paper's) or ``[low, high]``
+    :param device: torch device of the agent (``"auto"``: SB3's choice)
+    """
+
+    learning_rate: float = setting(1e-3, _positive)
+    gamma: float = setting(0.98, _unit_open_low)
+    tau: float = setting(0.05, _unit_open_low)
+    batch_size: int = setting(256, _at_least(1))
+    gradient_steps: int = setting(20, _at_least(1))
+    buffer_size: int = setting(500_000, _at_least(1))
+    warmup_episodes: int = setting(200, _at_least(1))
+    action_noise_sigma: float = setting(0.2, _at_least(0))
+    random_eps: float = setting(0.3, _probability)
+    net_arch: tuple[int, ...] = (256, 256, 256)
+    norm_obs: bool = True
+    clip_obs: float = setting(5.0, _positive)
+    action_l2_penalty: float = setting(0.0, _at_least(0))
+    q_target_clip: Any = None
+    device: str = "auto"
+
+
+@dataclass(frozen=True)
+class HerSettings:
+    """``her``: SB3's hindsight relabeling.
+
+    :param enabled: relabel goals (off: the buffer keeps the real goals only)
+    :param n_sampled_goal: virtual transitions per real one
+    :param goal_selection_strategy: ``future``, ``final`` or ``episode``
+    """
+
+    enabled: bool = True
+    n_sampled_goal: int = setting(4, _at_least(0))
+    goal_selection_strategy: str = setting("future", _one_of("future", "final", "episode"))
+
+
+@dataclass(frozen=True)
+class CAISettings:
+    """``cai``: the CAI components. Each key is a parameter of the component named in brackets, whose signature takes
+    its default from here.
+
+    :param prioritization: ``uniform`` (no CAI buffer), ``rank`` or ``proportional`` [CAIHerReplayBuffer]
+    :param alpha: priority exponent [CAIHerReplayBuffer]
+    :param bonus: add the exploration bonus [CAIBonusWrapper]
+    :param bonus_scale: λ of the bonus ``λ·clip(CAI, 0, max_score)`` [CAIBonusWrapper]
+    :param max_score: clip of the score in the bonus [CAIBonusWrapper]
+    :param reward_max: upper clip of task reward + bonus [CAIBonusWrapper]
+    :param extrinsic_scale: factor on the task reward [CAIBonusWrapper]
+    :param active: active action selection [ActiveExplorationCallback]
+    :param active_eps: probability of an active action per step [ActiveExplorationCallback ``eps``]
+    :param n_candidates: candidate actions per active decision [ActiveExplorationCallback]
+    :param n_actions: K, action samples in the CAI estimate [CAIScorer]
+    :param target_scale: factor on Δ achieved goal, the model's target [CAIModel]
+    :param hidden_sizes: hidden layers of the forward model [CAIModel]
+    :param activation: hidden activation [CAIModel]
+    :param input_norm: BatchNorm on the model's inputs [CAIModel]
+    :param spectral_norm_hidden: spectral norm on hidden layers [CAIModel]
+    :param min_var: lower bound of the predicted variance [CAIModel]
+    :param max_var: upper bound of the predicted variance [CAIModel]
+    :param model_lr: Adam learning rate [CAIModelTrainer ``lr``]
+    :param model_batch_size: minibatch size [CAITrainingSchedule ``batch_size``]
+    :param model_precision: one of :data:`PRECISIONS` [CAIModelTrainer ``precision``]
+    :param model_fused_adam: Adam's fused implementation [CAIModelTrainer ``fused``]
+    :param train_every: episodes between rounds [CAITrainingSchedule]
+    :param first_round: finished episodes at the first round [CAITrainingSchedule]
+    :param schedule: ``[first_episode, n_minibatches, recent_fraction]`` rows [CAITrainingSchedule ``phases``]
+    :param schedule_end: first episode index without training (``null``: never stop) [CAITrainingSchedule ``end``]
+    :param recent_episodes: size of the "recent" pool of the schedule [CAITrainingSchedule]
+    :param early_stopping: stop a round when the held-out NLL stops improving [RoundSettings]
+    :param validation_every: minibatches between validation checks [RoundSettings]
+    :param validate_first: check the held-out NLL before a round's first minibatch too [RoundSettings]
+    :param restore_best: end a round with its best check's weights [RoundSettings]
+    :param validation_size: transitions in the validation slice [RoundSettings]
+    :param patience: checks without improvement before stopping [RoundSettings]
+    :param min_delta: improvement of the validation NLL that counts [RoundSettings]
+    :param rescore_newest_only: rescore only the newest this many episodes between full rescores (``null``: always
+        everything, the paper) [CAIModelTrainingCallback]
+    """
+
+    prioritization: str = setting("uniform", _one_of("rank", "proportional", "uniform"))
+    alpha: float = setting(1.0, _positive)
+    bonus: bool = False
+    bonus_scale: float = setting(0.2, _at_least(0))
+    max_score: float = setting(2.0, _positive)
+    reward_max: float = 0.0
+    extrinsic_scale: float = 1.0
+    active: bool = False
+    active_eps: float = setting(0.3, _probability)
+    n_candidates: int = setting(32, _at_least(2))
+    n_actions: int = setting(32, _at_least(2))
+    target_scale: float = setting(1.0, _positive)
+    hidden_sizes: tuple[int, ...] = (256, 256, 256, 256)
+    activation: str = setting("tanh", _one_of("elu", "gelu", "leaky_relu", "relu", "silu", "tanh", ignore_case=True))
+    input_norm: bool = True
+    spectral_norm_hidden: bool = False
+    min_var: float = setting(1e-8, _positive)
+    max_var: float = 200.0
+    model_lr: float = setting(8e-4, _positive)
+    model_batch_size: int = setting(500, _at_least(1))
+    model_precision: str = setting("float32", _one_of(*PRECISIONS))
+    model_fused_adam: bool = False
+    train_every: int = setting(100, _at_least(1))
+    first_round: int = setting(200, _at_least(1))
+    schedule: tuple[tuple[int, int, float], ...] = PAPER_SCHEDULE
+    schedule_end: int | None = setting(10_200, _at_least(0))
+    recent_episodes: int = setting(100, _at_least(1))
+    early_stopping: bool = False
+    validation_every: int = setting(1_000, _at_least(1))
+    validate_first: bool = False
+    restore_best: bool = False
+    validation_size: int = setting(5_000, _at_least(1))
+    patience: int = setting(2, _at_least(1))
+    min_delta: float = setting(0.01, _at_least(0))
+    rescore_newest_only: int | None = None
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """``eval``: deterministic test episodes during training.
+
+    :param every_episodes: training episodes between evaluations
+    :param n_episodes: test episodes per evaluation (0: none)
+    :param stop_at_success: stop once ``stop_consecutive`` evaluations in a row reached this success rate
+        (``null``: train the whole budget)
+    :param stop_consecutive: evaluations in a row for ``stop_at_success``
+    """
+
+    every_episodes: int = setting(200, _at_least(1))
+    n_episodes: int = setting(100, _at_least(0))
+    stop_at_success: float | None = None
+    stop_consecutive: int = setting(1, _at_least(1))
+
+
+@dataclass(frozen=True)
+class CheckpointSettings:
+    """``checkpoint``: what is saved to resume.
+
+    :param every_episodes: training episodes between checkpoints (and one at the end)
+    :param save_buffer: save the replay buffer too (needed to resume without losing data)
+    """
+
+    every_episodes: int = setting(1_000, _at_least(1))
+    save_buffer: bool = True
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The whole configuration of a run.
+
+    :param preset: the preset the run was made from (``sb3-cai train``'s default preset)
+    :param env: gymnasium id (``sb3-cai train``'s default env)
+    :param seed: random seed
+    :param episodes: training budget in episodes (the env settings of :mod:`sb3_cai.presets` may change it)
+    :param algo: ``ddpg``, ``td3``, ``sac`` or ``tqc``
+    :param n_envs: parallel training envs
+    :param torch_threads: torch's intra-op threads
+    :param progress_bar: SB3's progress bar
+    """
+
+    preset: str = "cai-prio"
+    env: str = "OneDSlide-v0"
+    seed: int = 0
+    episodes: int = setting(20_000, _at_least(1))
+    algo: str = setting("ddpg", _one_of("ddpg", "td3", "sac", "tqc"))
+    n_envs: int = setting(1, _at_least(1))
+    torch_threads: int = setting(1, _at_least(1))
+    progress_bar: bool = True
+    agent: AgentSettings = field(default_factory=AgentSettings)
+    her: HerSettings = field(default_factory=HerSettings)
+    cai: CAISettings = field(default_factory=CAISettings)
+    eval: EvalSettings = field(default_factory=EvalSettings)
+    checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
+
+
+def _as_plain_data(value: Any) -> Any:
+    """Tuples (immutable dataclass defaults) as lists, recursively: the form YAML files and overrides use."""
+    if isinstance(value, dict):
+        return {key: _as_plain_data(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_as_plain_data(item) for item in value]
+    return value
+
+
+#: Every default of a run as plain data (the schema of :func:`deep_update`'s strict mode).
+DEFAULTS: Config = _as_plain_data(asdict(RunSettings()))
+
 #: Keys whose default is a value but that also accept ``null`` (``None``): ``cai.schedule_end: null`` never stops
 #: training the model. Every other key with a non-``None`` default refuses ``null``.
 NULLABLE_KEYS = frozenset({"cai.schedule_end"})
 
 #: Keys that take values of several types (``agent.q_target_clip``: ``null``, ``"sparse"`` or ``[low, high]``). An env's
 #: settings may give them a value of one type; an override of another type is still accepted and checked by
-#: :func:`sb3_cai.presets.validate_config`.
+#: :func:`validate_config`.
 ANY_TYPE_KEYS = frozenset({"agent.q_target_clip"})
 
 
@@ -167,3 +431,95 @@ def save_yaml(config: Config, path: str | Path) -> None:
     :param path: The file to write.
     """
     Path(path).write_text(yaml.safe_dump(config, sort_keys=False))
+
+
+_SECTIONS: dict[str, type] = {
+    "agent": AgentSettings,
+    "her": HerSettings,
+    "cai": CAISettings,
+    "eval": EvalSettings,
+    "checkpoint": CheckpointSettings,
+}
+
+
+def _rules(settings: type) -> dict[str, Rule]:
+    return {f.name: f.metadata["rule"] for f in fields(settings) if "rule" in f.metadata}
+
+
+def check_setting(settings: type, name: str, value: Any) -> None:
+    """Apply a setting's :class:`Rule` to a component argument (the components call this, so that a rule is written
+    once, here); raise ``ValueError`` naming the argument.
+
+    :param settings: the schema class that holds the setting (e.g. :class:`CAISettings`)
+    :param name: the setting's name
+    :param value: the argument
+    """
+    rule = _rules(settings)[name]
+    if value is not None and not rule.ok(value):
+        raise ValueError(f"{name} must be {rule.expected}, got {value!r}")
+
+
+def validate_config(config: Config) -> None:
+    """Check the values of a full configuration that types alone do not constrain: every :class:`Rule` of the schema
+    and the rules that involve several keys; raise :class:`ConfigError` naming the key.
+
+    :param config: A full configuration.
+    """
+    checks = [(key, rule, config[key]) for key, rule in _rules(RunSettings).items()]
+    for section, settings in _SECTIONS.items():
+        checks += [(f"{section}.{key}", rule, config[section][key]) for key, rule in _rules(settings).items()]
+    for key, rule, value in checks:
+        if value is not None and not rule.ok(value):
+            raise ConfigError(f"Configuration value {key}={value!r} is out of range (must be {rule.expected})")
+    agent, cai = config["agent"], config["cai"]
+    if not cai["max_var"] > cai["min_var"]:
+        raise ConfigError(f"Configuration value cai.max_var={cai['max_var']!r} is out of range (must be > cai.min_var)")
+    from sb3_cai.components import q_target_clip_bounds, requests_ddpg_regularisers
+
+    q_target_clip_bounds(config)  # raises on a malformed value
+    if requests_ddpg_regularisers(config) and config["algo"] != "ddpg":
+        raise ConfigError(
+            f"agent.action_l2_penalty and agent.q_target_clip are the paper's DDPG settings; algo={config['algo']!r} "
+            "does not support them (use algo=ddpg or leave them at 0 / null)"
+        )
+    for key in ("agent.net_arch", "cai.hidden_sizes"):
+        section, leaf = key.split(".")
+        sizes = config[section][leaf]
+        if not sizes or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in sizes):
+            raise ConfigError(f"Configuration value {key}={sizes!r} must be a list of positive integers")
+    _validate_schedule(cai)
+    _validate_stop_at_success(config)
+    newest = cai["rescore_newest_only"]
+    if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
+        raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
+    if cai["active"] and cai["active_eps"] + agent["random_eps"] > 1:
+        raise ConfigError(
+            f"cai.active_eps + agent.random_eps = {cai['active_eps'] + agent['random_eps']} "
+            "exceeds 1 (both are per-step probabilities)"
+        )
+    if cai["bonus"] is False and cai["extrinsic_scale"] != 1.0:
+        raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")
+
+
+def _validate_schedule(cai: Config) -> None:
+    """``cai.schedule`` and its companions, checked by :class:`~sb3_cai.schedule.CAITrainingSchedule` itself."""
+    schedule = cai["schedule"]
+    if not schedule or any(not isinstance(phase, (list, tuple)) or len(phase) != 3 for phase in schedule):
+        raise ConfigError("Configuration value cai.schedule must be a list of [first_episode, n_minibatches, recent_fraction]")
+    from sb3_cai.schedule import CAITrainingSchedule  # pure Python
+
+    try:
+        CAITrainingSchedule.from_phases(schedule, first_round=cai["first_round"], end=cai["schedule_end"])
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"Configuration value cai.schedule={schedule!r}: {error}") from error
+
+
+def _validate_stop_at_success(config: Config) -> None:
+    """``eval.stop_at_success``: null or a success rate in (0, 1], and only with evaluations."""
+    stop = config["eval"]["stop_at_success"]
+    if stop is None:
+        return
+    if isinstance(stop, bool) or not isinstance(stop, (int, float)) or not 0 < stop <= 1:
+        raise ConfigError(f"Configuration value eval.stop_at_success={stop!r} must be null or a success rate in (0, 1]")
+    if config["eval"]["n_episodes"] == 0:
+        raise ConfigError("eval.stop_at_success needs evaluations (eval.n_episodes > 0)")

@@ -10,6 +10,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from sb3_cai.config import PAPER_SCHEDULE, CAISettings, check_setting
+
 __all__ = ["CAITrainingSchedule", "TrainingPhase"]
 
 
@@ -39,12 +41,7 @@ class TrainingPhase:
 
 
 def _paper_phases() -> tuple[TrainingPhase, ...]:
-    return (
-        TrainingPhase(0, 40_000, 0.0),
-        TrainingPhase(200, 10_000, 0.0),
-        TrainingPhase(1_200, 10_000, 0.25),
-        TrainingPhase(5_200, 5_000, 0.25),
-    )
+    return tuple(TrainingPhase(*phase) for phase in PAPER_SCHEDULE)
 
 
 @dataclass(frozen=True)
@@ -70,11 +67,11 @@ class CAITrainingSchedule:
     """
 
     phases: tuple[TrainingPhase, ...] = field(default_factory=_paper_phases)
-    first_round: int = 200
-    train_every: int = 100
-    end: int | None = 10_200
-    batch_size: int = 500
-    recent_episodes: int = 100
+    first_round: int = CAISettings.first_round
+    train_every: int = CAISettings.train_every
+    end: int | None = CAISettings.schedule_end
+    batch_size: int = CAISettings.model_batch_size
+    recent_episodes: int = CAISettings.recent_episodes
 
     def __post_init__(self) -> None:
         phases = tuple(
@@ -86,10 +83,15 @@ class CAITrainingSchedule:
         starts = [p.start_episode for p in phases]
         if starts != sorted(set(starts)):
             raise ValueError(f"Schedule phases must have strictly increasing start episodes, got {starts}")
-        if self.first_round < 1 or self.train_every < 1 or self.batch_size < 1 or self.recent_episodes < 1:
-            raise ValueError("first_round, train_every, batch_size and recent_episodes must all be >= 1")
-        if self.end is not None and self.end < 0:
-            raise ValueError(f"end must be >= 0 or None, got {self.end}")
+        # The rules of the schema's settings these fields come from (written once, in sb3_cai.config).
+        for setting, value in (
+            ("first_round", self.first_round),
+            ("train_every", self.train_every),
+            ("model_batch_size", self.batch_size),
+            ("recent_episodes", self.recent_episodes),
+            ("schedule_end", self.end),
+        ):
+            check_setting(CAISettings, setting, value)
 
     @classmethod
     def paper(cls) -> "CAITrainingSchedule":
@@ -99,7 +101,7 @@ class CAITrainingSchedule:
     @classmethod
     def from_phases(cls, phases: Iterable[Sequence[float] | TrainingPhase], **kwargs: Any) -> "CAITrainingSchedule":
         """
-        Build a schedule from ``[start_episode, n_batches, recent_fraction]`` rows (e.g. ``presets.PAPER_SCHEDULE``).
+        Build a schedule from ``[start_episode, n_batches, recent_fraction]`` rows (e.g. :data:`~sb3_cai.config.PAPER_SCHEDULE`).
 
         :param phases: the rows
         :param kwargs: the other fields of :class:`CAITrainingSchedule`

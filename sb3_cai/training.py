@@ -34,18 +34,10 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
-from sb3_cai.config import Config, ConfigError, RunError, deep_update, load_yaml, save_yaml
+from sb3_cai.components import RunComponents, bonus_wrapper_kwargs, run_components
+from sb3_cai.config import DEFAULTS, Config, ConfigError, RunError, deep_update, load_yaml, save_yaml
 from sb3_cai.evaluation import EpisodeEvalCallback, drop_results_after
-from sb3_cai.presets import (
-    BASE_CONFIG,
-    bonus_wrapper_kwargs,
-    env_short_id,
-    exploration_callback_kwargs,
-    q_target_clip_bounds,
-    training_callback_kwargs,
-    uses_cai_model,
-    uses_regularized_ddpg,
-)
+from sb3_cai.presets import env_short_id
 from sb3_cai.random_state import (
     ResetRecorder,
     capture_global_random_state,
@@ -91,11 +83,15 @@ def agent_class(config: Config) -> type[OffPolicyAlgorithm]:
 
     :param config: The run configuration.
     """
-    if uses_regularized_ddpg(config):
+    return _agent_class(run_components(config, horizon=1).algo)
+
+
+def _agent_class(algo: str) -> type[OffPolicyAlgorithm]:
+    if algo == "regularized_ddpg":
         from sb3_cai.ddpg import RegularizedDDPG
 
         return RegularizedDDPG
-    return algorithm_class(config["algo"])
+    return algorithm_class(algo)
 
 
 def ensure_env_registered(env_id: str) -> str:
@@ -193,69 +189,48 @@ def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> Off
     :param env: The training VecEnv.
     :param tensorboard_log: TensorBoard folder (``None`` disables it).
     """
-    agent = config["agent"]
-    horizon = episode_length(config["env"])
-    n_envs = config["n_envs"]
-    algo_class = agent_class(config)
-    replay_buffer_class: type[HerReplayBuffer]
-    buffer_kwargs: dict[str, Any] = {
-        "n_sampled_goal": config["her"]["n_sampled_goal"] if config["her"]["enabled"] else 0,
-        "goal_selection_strategy": config["her"]["goal_selection_strategy"],
-    }
-    if uses_cai_model(config):
+    components = run_components(config, episode_length(config["env"]))
+    replay_buffer_class: type[HerReplayBuffer] = HerReplayBuffer
+    if components.cai_buffer:
         from sb3_cai.buffers import CAIHerReplayBuffer
 
         replay_buffer_class = CAIHerReplayBuffer
-        buffer_kwargs.update(prioritization=config["cai"]["prioritization"], alpha=config["cai"]["alpha"])
-    else:
-        replay_buffer_class = HerReplayBuffer
     kwargs: dict[str, Any] = {
-        "learning_rate": agent["learning_rate"],
-        "buffer_size": agent["buffer_size"],
-        "learning_starts": agent["warmup_episodes"] * horizon,
-        "batch_size": agent["batch_size"],
-        "tau": agent["tau"],
-        "gamma": agent["gamma"],
-        # One round of updates per collected episode (per episode of every sub-env when n_envs > 1).
-        "train_freq": (1, "episode") if n_envs == 1 else (horizon, "step"),
-        "gradient_steps": agent["gradient_steps"] * n_envs,
+        **components.agent_kwargs,
         "replay_buffer_class": replay_buffer_class,
-        "replay_buffer_kwargs": buffer_kwargs,
-        "policy_kwargs": {"net_arch": list(agent["net_arch"])},
+        "replay_buffer_kwargs": components.buffer_kwargs,
         "tensorboard_log": tensorboard_log,
-        "seed": config["seed"],
-        "device": agent["device"],
         "verbose": 0,
     }
-    if config["algo"] in ("ddpg", "td3"):
+    if components.action_noise_sigma is not None:
         assert env.action_space.shape is not None, "DDPG/TD3 need a Box action space"
         action_dim = int(np.prod(env.action_space.shape))
-        kwargs["action_noise"] = NormalActionNoise(np.zeros(action_dim), agent["action_noise_sigma"] * np.ones(action_dim))
-    if uses_regularized_ddpg(config):
-        kwargs["action_l2_penalty"] = agent["action_l2_penalty"]
-        kwargs["q_target_clip"] = q_target_clip_bounds(config)
-    return algo_class("MultiInputPolicy", env, **kwargs)
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(action_dim), components.action_noise_sigma * np.ones(action_dim))
+    return _agent_class(components.algo)("MultiInputPolicy", env, **kwargs)
 
 
-def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallback | None]:
-    """The CAI model-training callback (when the config uses the model) and the exploration callback.
+def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallback | None, BaseCallback | None]:
+    """The CAI model-training callback with its diagnostics (when the config uses the model) and the exploration
+    callback.
 
     :param config: The run configuration.
-    :return: ``(training_callback, exploration_callback)``; either may be ``None``.
+    :return: ``(training_callback, diagnostics_callback, exploration_callback)``; any may be ``None``.
     """
-    from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
+    from sb3_cai.callbacks import ActiveExplorationCallback, CAIDiagnosticsCallback, CAIModelTrainingCallback
 
-    training_callback: BaseCallback | None = None
-    if uses_cai_model(config):
+    components: RunComponents = run_components(config, horizon=1)
+    training_callback: CAIModelTrainingCallback | None = None
+    diagnostics: BaseCallback | None = None
+    if components.training_kwargs is not None:
         device = config["agent"]["device"]
         training_callback = CAIModelTrainingCallback(
-            **training_callback_kwargs(config), device=None if device == "auto" else device, seed=config["seed"]
+            **components.training_kwargs, device=None if device == "auto" else device, seed=config["seed"]
         )
-    exploration_kwargs = exploration_callback_kwargs(config)
+        diagnostics = CAIDiagnosticsCallback(training_callback)
     exploration_callback: BaseCallback | None = None
-    if exploration_kwargs is not None:
-        exploration_callback = ActiveExplorationCallback(**exploration_kwargs, seed=config["seed"] + 1)
-    return training_callback, exploration_callback
+    if components.exploration_kwargs is not None:
+        exploration_callback = ActiveExplorationCallback(**components.exploration_kwargs, seed=config["seed"] + 1)
+    return training_callback, diagnostics, exploration_callback
 
 
 class RunCheckpointCallback(BaseCallback):
@@ -417,8 +392,7 @@ def train(config: Config, log_dir: str | Path = "runs", run_name: str | None = N
     th.set_num_threads(config["torch_threads"])
     env = make_vec_env(config)
     agent = build_agent(config, env, tensorboard_log=str(run_dir / "tb"))
-    training_callback, exploration_callback = build_cai_callbacks(config)
-    _learn(config, run_dir, agent, training_callback, exploration_callback, episodes_done=0, verbose=verbose)
+    _learn(config, run_dir, agent, build_cai_callbacks(config), episodes_done=0, verbose=verbose)
     return run_dir
 
 
@@ -438,7 +412,7 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
     if not (run_dir / CONFIG_FILE).is_file():
         raise RunError(f"{str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
     # Keys added to sb3-cai after the run was saved take their defaults (the saved values are kept as they are).
-    config = deep_update(BASE_CONFIG, load_yaml(run_dir / CONFIG_FILE), strict=False)
+    config = deep_update(DEFAULTS, load_yaml(run_dir / CONFIG_FILE), strict=False)
     if episodes is not None:
         config["episodes"] = episodes
     config["progress_bar"] = progress_bar
@@ -483,7 +457,8 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
             agent.load_replay_buffer(checkpoint / "replay_buffer.pkl")
         except Exception as error:
             raise RunError(f"Corrupt replay buffer {str(checkpoint / 'replay_buffer.pkl')!r}: {error}") from error
-    training_callback, exploration_callback = build_cai_callbacks(config)
+    cai_callbacks = build_cai_callbacks(config)
+    training_callback = cai_callbacks[0]
     if training_callback is not None:
         if not (checkpoint / "cai_model.pt").is_file():
             raise RunError(f"Run {str(run_dir)!r} uses CAI but its checkpoint has no cai_model.pt")
@@ -491,16 +466,7 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
             training_callback.load(checkpoint / "cai_model.pt")  # type: ignore[attr-defined]
         except Exception as error:
             raise RunError(f"Corrupt CAI model checkpoint {str(checkpoint / 'cai_model.pt')!r}: {error}") from error
-    _learn(
-        config,
-        run_dir,
-        agent,
-        training_callback,
-        exploration_callback,
-        episodes_done=episodes_done,
-        verbose=verbose,
-        random_state=random_state,
-    )
+    _learn(config, run_dir, agent, cai_callbacks, episodes_done=episodes_done, verbose=verbose, random_state=random_state)
     return run_dir
 
 
@@ -559,12 +525,12 @@ def _learn(
     config: Config,
     run_dir: Path,
     agent: BaseAlgorithm,
-    training_callback: BaseCallback | None,
-    exploration_callback: BaseCallback | None,
+    cai_callbacks: tuple[BaseCallback | None, BaseCallback | None, BaseCallback | None],
     episodes_done: int,
     verbose: int,
     random_state: dict[str, Any] | None = None,
 ) -> None:
+    training_callback, diagnostics, exploration_callback = cai_callbacks
     horizon = episode_length(config["env"])
     remaining = config["episodes"] - episodes_done
     if remaining <= 0:
@@ -593,7 +559,9 @@ def _learn(
         evaluation=evaluation,
         exploration=exploration_callback,
     )
-    callbacks = [cb for cb in (training_callback, exploration_callback) if cb is not None] + [evaluation, checkpoint]
+    # The diagnostics right after the training callback: they read the round it has just run.
+    callbacks = [cb for cb in (training_callback, diagnostics, exploration_callback) if cb is not None]
+    callbacks += [evaluation, checkpoint]
     if random_state is not None:  # last: loading the agent reseeded the global generators from the run's seed
         restore_global_random_state(random_state["global"])
         set_generator_state(agent.action_space.np_random, random_state["action_space"])

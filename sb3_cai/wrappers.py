@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_cai.buffers import SCORE_INFO_KEY
+from sb3_cai.config import CAISettings, check_setting
 
 
 def _check_finite(name: str, value: float) -> float:
@@ -58,12 +59,14 @@ class CAIBonusWrapper(gym.Wrapper):
     def __init__(
         self,
         env: gym.Env,
-        bonus_scale: float = 0.2,
-        max_score: float = 2.0,
-        reward_max: float = 0.0,
-        extrinsic_scale: float = 1.0,
+        bonus_scale: float = CAISettings.bonus_scale,
+        max_score: float = CAISettings.max_score,
+        reward_max: float = CAISettings.reward_max,
+        extrinsic_scale: float = CAISettings.extrinsic_scale,
     ):
         super().__init__(env)
+        for name, value in (("bonus_scale", bonus_scale), ("max_score", max_score)):
+            check_setting(CAISettings, name, value)
         self.bonus_scale = _check_finite("bonus_scale", bonus_scale)
         self.max_score = _check_finite("max_score", max_score)
         self.reward_max = _check_finite("reward_max", reward_max)

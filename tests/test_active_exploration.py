@@ -226,7 +226,9 @@ def test_checkpoint_during_training_is_a_clean_zip(tmp_path: Path, with_training
     callbacks: list[BaseCallback] = []
     if with_training_callback:
         schedule = CAITrainingSchedule(phases=[(0, 10, 0.0)], first_round=2, train_every=2, end=None, batch_size=32)
-        callbacks.append(CAIModelTrainingCallback(schedule=schedule, model_kwargs=dict(hidden_sizes=(16,)), n_actions=4))
+        callbacks.append(
+            CAIModelTrainingCallback(schedule=schedule, model_kwargs=dict(hidden_sizes=(16,)), scorer_kwargs=dict(n_actions=4))
+        )
         callbacks.append(ActiveExplorationCallback(eps=1.0, seed=0))  # finds the scorer on the buffer
     else:
         callbacks.append(ActiveExplorationCallback(eps=1.0, scorer=MarkerScorer(), seed=0))  # type: ignore[arg-type]
@@ -257,7 +259,9 @@ def test_checkpoint_during_training_is_a_clean_zip(tmp_path: Path, with_training
 
 def test_inactive_until_training_callback_attaches_scorer() -> None:
     schedule = CAITrainingSchedule(phases=[(0, 10, 0.0)], first_round=6, train_every=6, end=None, batch_size=32)
-    training = CAIModelTrainingCallback(schedule=schedule, model_kwargs=dict(hidden_sizes=(16,)), n_actions=4, seed=0)
+    training = CAIModelTrainingCallback(
+        schedule=schedule, model_kwargs=dict(hidden_sizes=(16,)), scorer_kwargs=dict(n_actions=4), seed=0
+    )
     active = ActiveExplorationCallback(eps=1.0, seed=0)
     log: list[tuple[int, int]] = []
 

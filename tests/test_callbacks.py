@@ -1,6 +1,7 @@
 """Tests of CAIModelTrainingCallback and its schedule: rounds, rescoring, logging, ROC-AUC, save/load/resume."""
 
 import copy
+import dataclasses
 import json
 import os
 import subprocess
@@ -19,10 +20,10 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_cai.buffers import CAIHerReplayBuffer
-from sb3_cai.callbacks import CAIModelTrainingCallback
+from sb3_cai.callbacks import CAIDiagnosticsCallback, CAIModelTrainingCallback
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
-from sb3_cai.influence.trainer import CAIModelTrainer
+from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.schedule import CAITrainingSchedule, TrainingPhase
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,10 +76,17 @@ def make_ddpg(env: Any, n_envs: int = 1, seed: int = 0, **kwargs: Any) -> DDPG:
     return DDPG("MultiInputPolicy", env, **defaults)
 
 
+def with_round_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``kwargs`` with the fields of :class:`RoundSettings` gathered into ``round_settings``."""
+    names = {field.name for field in dataclasses.fields(RoundSettings)}
+    rounds = {key: kwargs.pop(key) for key in list(kwargs) if key in names}
+    return {**kwargs, "round_settings": RoundSettings(**rounds) if rounds else None}
+
+
 def fixed_scorer_callback(schedule: CAITrainingSchedule | None = None, **kwargs: Any) -> CAIModelTrainingCallback:
     model = CAIModel(N_BITS, N_BITS, N_BITS, hidden_sizes=(32, 32))
     scorer = FixedCandidateScorer(model, gym.spaces.Box(-1, 1, (N_BITS,), np.float32), n_actions=8)
-    return CAIModelTrainingCallback(scorer=scorer, schedule=schedule or tiny_schedule(), seed=0, **kwargs)
+    return CAIModelTrainingCallback(scorer=scorer, schedule=schedule or tiny_schedule(), seed=0, **with_round_settings(kwargs))
 
 
 def valid_obs_and_scores(buffer: CAIHerReplayBuffer) -> tuple[np.ndarray, np.ndarray]:
@@ -138,9 +146,24 @@ def test_tiny_schedule_round_due(before: int, after: int, due: bool) -> None:
 
 
 def test_schedule_from_presets_and_dict_round_trip() -> None:
-    presets = pytest.importorskip("sb3_cai.presets")
-    from_presets = CAITrainingSchedule.from_phases(presets.PAPER_SCHEDULE)
-    assert from_presets == CAITrainingSchedule.paper()
+    from sb3_cai.config import PAPER_SCHEDULE
+
+    # The paper's numbers (spec §3), written out: the schema's schedule is the one the default schedule uses.
+    paper = CAITrainingSchedule.paper()
+    assert paper.phases == (
+        TrainingPhase(0, 40_000, 0.0),
+        TrainingPhase(200, 10_000, 0.0),
+        TrainingPhase(1_200, 10_000, 0.25),
+        TrainingPhase(5_200, 5_000, 0.25),
+    )
+    assert (paper.first_round, paper.train_every, paper.end, paper.batch_size, paper.recent_episodes) == (
+        200,
+        100,
+        10_200,
+        500,
+        100,
+    )
+    assert CAITrainingSchedule.from_phases(PAPER_SCHEDULE) == paper
     schedule = tiny_schedule()
     assert CAITrainingSchedule.from_dict(json.loads(json.dumps(schedule.to_dict()))) == schedule
     assert schedule.phases[1] == TrainingPhase(8, 20, 0.25)
@@ -179,7 +202,7 @@ def test_error_without_goal_observation() -> None:
 @pytest.mark.parametrize("threshold", [0.0, -1e-3, float("nan"), float("inf")])
 def test_error_on_bad_moved_threshold(threshold: float) -> None:
     with pytest.raises(ValueError, match="moved_threshold"):
-        CAIModelTrainingCallback(moved_threshold=threshold)
+        CAIDiagnosticsCallback(CAIModelTrainingCallback(), moved_threshold=threshold)
 
 
 def test_error_on_model_env_mismatch() -> None:
@@ -322,15 +345,16 @@ def test_validate_first_counts_the_first_check_against_the_model_before_the_roun
 
 
 def test_validate_first_is_a_config_key() -> None:
+    from sb3_cai.components import training_callback_kwargs
     from sb3_cai.config import parse_overrides
-    from sb3_cai.presets import make_config, training_callback_kwargs
+    from sb3_cai.presets import make_config
 
-    assert training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))["validate_first"] is False
+    assert training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))["round_settings"]["validate_first"] is False
     config = make_config("cai-prio", "FetchPush-v4", parse_overrides(["cai.early_stopping=true", "cai.validate_first=true"]))
-    assert CAIModelTrainingCallback(**training_callback_kwargs(config)).validate_first is True
-    assert training_callback_kwargs(config)["restore_best"] is False
+    assert CAIModelTrainingCallback(**training_callback_kwargs(config)).round_settings.validate_first is True
+    assert training_callback_kwargs(config)["round_settings"]["restore_best"] is False
     config = make_config("cai-prio", "FetchPush-v4", parse_overrides(["cai.early_stopping=true", "cai.restore_best=true"]))
-    assert CAIModelTrainingCallback(**training_callback_kwargs(config)).restore_best is True
+    assert CAIModelTrainingCallback(**training_callback_kwargs(config)).round_settings.restore_best is True
 
 
 class ScriptedTrainer(CAIModelTrainer):
@@ -360,10 +384,10 @@ def scripted_callback(script: list[float], **kwargs: Any) -> CAIModelTrainingCal
     scorer = FixedCandidateScorer(model, gym.spaces.Box(-1, 1, (N_BITS,), np.float32), n_actions=8)
     trainer = ScriptedTrainer(model, script, batch_size=64, seed=0)
     schedule = tiny_schedule(phases=[(0, 200, 0.0)])
+    settings = dict(early_stopping=True, validation_every=10, validate_first=True, patience=2, holdout_every=3, **kwargs)
     return CAIModelTrainingCallback(
-        scorer=scorer, trainer=trainer, schedule=schedule, seed=0, early_stopping=True, validation_every=10,
-        validate_first=True, patience=2, holdout_every=3, **kwargs
-    )  # fmt: skip
+        scorer=scorer, trainer=trainer, schedule=schedule, seed=0, round_settings=RoundSettings(**settings)
+    )
 
 
 def states_equal(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> bool:
@@ -421,15 +445,16 @@ def test_restore_best_leaves_a_converged_model_unchanged_and_skips_the_rescore()
 
 
 def test_model_precision_and_fused_adam_are_config_keys_that_reach_the_trainer() -> None:
+    from sb3_cai.components import training_callback_kwargs
     from sb3_cai.config import ConfigError, parse_overrides
-    from sb3_cai.presets import make_config, training_callback_kwargs
+    from sb3_cai.presets import make_config
 
     default = training_callback_kwargs(make_config("cai-prio", "FetchPush-v4"))["trainer_kwargs"]
-    assert default == {"precision": "float32", "fused": False}
+    assert default == {"lr": 8e-4, "precision": "float32", "fused": False}
     overrides = parse_overrides(["cai.model_precision=bfloat16", "cai.model_fused_adam=true"])
     config = make_config("cai-prio", "FetchPush-v4", overrides)
     trainer_kwargs = training_callback_kwargs(config)["trainer_kwargs"]
-    assert trainer_kwargs == {"precision": "bfloat16", "fused": True}
+    assert trainer_kwargs == {"lr": 8e-4, "precision": "bfloat16", "fused": True}
     training = fixed_scorer_callback(trainer_kwargs=trainer_kwargs)
     make_ddpg(make_vec_env()).learn(14 * MAX_STEPS, callback=training)
     assert training.trainer is not None and training.n_rounds >= 1
@@ -450,7 +475,7 @@ def test_logged_keys_are_finite(tmp_path: Path) -> None:
     training = fixed_scorer_callback()
     model = make_ddpg(make_vec_env())
     model.set_logger(configure(str(tmp_path), ["json", "csv", "tensorboard"]))
-    model.learn(16 * MAX_STEPS, callback=training, log_interval=1)
+    model.learn(16 * MAX_STEPS, callback=[training, CAIDiagnosticsCallback(training)], log_interval=1)
     rows = [row for row in read_json_log(tmp_path) if "cai/model_nll" in row]
     assert rows, "no cai/ metrics were written"
     keys = {
@@ -517,9 +542,10 @@ def test_online_roc_auc(sign: float, roc_auc: float, n_envs: int) -> None:
     scorer = LabelOracleScorer(model_net, gym.spaces.Box(-1, 1, (N_BITS,), np.float32), n_actions=4)
     scorer.sign = sign
     training = CAIModelTrainingCallback(scorer=scorer, schedule=tiny_schedule(), seed=0)
+    diagnostics = CAIDiagnosticsCallback(training)
     model = make_ddpg(make_vec_env(n_envs, wrapper=BitZeroLabel), n_envs=n_envs)
-    model.learn(12 * MAX_STEPS, callback=training)
-    metrics = training.last_round_metrics
+    model.learn(12 * MAX_STEPS, callback=[training, diagnostics])
+    metrics = diagnostics.last_metrics
     assert metrics["roc_auc"] == pytest.approx(roc_auc, abs=1e-9)
     assert 0.0 <= metrics["average_precision"] <= 1.0
     if sign > 0:
@@ -528,8 +554,9 @@ def test_online_roc_auc(sign: float, roc_auc: float, n_envs: int) -> None:
 
 def test_roc_auc_skipped_without_labels() -> None:
     training = fixed_scorer_callback()
-    make_ddpg(make_vec_env()).learn(8 * MAX_STEPS, callback=training)
-    assert training.n_rounds >= 1 and "roc_auc" not in training.last_round_metrics
+    diagnostics = CAIDiagnosticsCallback(training)
+    make_ddpg(make_vec_env()).learn(8 * MAX_STEPS, callback=[training, diagnostics])
+    assert training.n_rounds >= 1 and diagnostics.last_metrics and "roc_auc" not in diagnostics.last_metrics
 
 
 # ---------------------------------------------------------------------------------------------------- save / load / resume
@@ -537,13 +564,17 @@ def test_roc_auc_skipped_without_labels() -> None:
 
 def test_default_callback_builds_model_from_env() -> None:
     training = CAIModelTrainingCallback(
-        schedule=tiny_schedule(), model_kwargs=dict(hidden_sizes=(16, 16)), target_scale=50.0, n_actions=4, seed=0
+        schedule=tiny_schedule(),
+        model_kwargs=dict(hidden_sizes=(16, 16), target_scale=50.0),
+        scorer_kwargs=dict(n_actions=4),
+        seed=0,
     )
     make_ddpg(make_vec_env()).learn(6 * MAX_STEPS, callback=training)
     assert isinstance(training.cai_model, CAIModel) and isinstance(training.scorer, CAIScorer)
     assert (training.cai_model.obs_dim, training.cai_model.action_dim, training.cai_model.target_dim) == (4, 4, 4)
     assert training.cai_model.target_scale == 50.0
-    assert training.cai_model.arch["hidden_sizes"] == (16, 16)
+    assert training.cai_model.get_constructor_kwargs()["hidden_sizes"] == (16, 16)
+    assert training.scorer.n_actions == 4
 
 
 def test_save_load_resume(tmp_path: Path) -> None:

@@ -31,11 +31,12 @@ from torch.nn.utils import parametrize
 from sb3_cai import cli, training
 from sb3_cai import evaluation as evaluation_module
 from sb3_cai.buffers import CAIHerReplayBuffer
-from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
-from sb3_cai.config import ConfigError, parse_overrides
+from sb3_cai.callbacks import ActiveExplorationCallback, CAIDiagnosticsCallback, CAIModelTrainingCallback
+from sb3_cai.components import training_callback_kwargs
+from sb3_cai.config import DEFAULTS, ConfigError, parse_overrides
 from sb3_cai.evaluation import RESULT_FIELDS, read_results
 from sb3_cai.influence import CAIModel
-from sb3_cai.presets import PRESETS, make_config, training_callback_kwargs
+from sb3_cai.presets import DEFAULT_RUN, PRESETS, make_config
 from sb3_cai.training import STOPPED_KEY
 from sb3_cai.wrappers import CAIBonusWrapper
 
@@ -135,7 +136,10 @@ def test_exponent_notation_in_set_is_a_number(capsys: pytest.CaptureFixture[str]
 def test_config_without_arguments_is_the_short_default_run(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run_cli(["config"], capsys)
     assert code == 0
-    assert yaml.safe_load(out) == make_config(cli.DEFAULT_PRESET, cli.DEFAULT_ENV, {"episodes": cli.DEFAULT_EPISODES})
+    config = yaml.safe_load(out)
+    assert config == make_config(overrides=DEFAULT_RUN)
+    assert (config["preset"], config["env"]) == (DEFAULTS["preset"], DEFAULTS["env"]) == ("cai-prio", "OneDSlide-v0")
+    assert config["episodes"] == DEFAULT_RUN["episodes"]
     # With an explicit preset the budget is the env's.
     _, out, _ = run_cli(["config", "--preset", "her"], capsys)
     assert yaml.safe_load(out)["episodes"] == 3_000
@@ -161,8 +165,10 @@ def model_round_settings(config: dict[str, Any]) -> tuple[Any, ...]:
     """How the model-training callback built from ``config`` ends and rescores a round: early stopping, validation
     interval, check before the round, restore the best weights, newest-episodes rescoring, trainer precision / Adam."""
     kwargs = training_callback_kwargs(config)
-    keys = ("early_stopping", "validation_every", "validate_first", "restore_best", "rescore_newest_only", "trainer_kwargs")
-    return tuple(kwargs[key] for key in keys)
+    rounds = tuple(
+        kwargs["round_settings"][key] for key in ("early_stopping", "validation_every", "validate_first", "restore_best")
+    )
+    return (*rounds, kwargs["rescore_newest_only"], kwargs["trainer_kwargs"])
 
 
 def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_runs() -> None:
@@ -187,13 +193,20 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
     )
     assert fast["preset"] == "cai-prio-fast"
     assert {**fast, "preset": "cai-prio"} == arm
-    run_dir = REPO / "results" / "sample_efficiency_paper_ddpg" / "runs" / "FetchPush-v4_cai-prio-fast_s0"
+    run_dir = REPO / "tests" / "data" / "preset_runs" / "FetchPush-v4_cai-prio-fast_s0"
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["cai"] == {**fast["cai"], "model_precision": "bfloat16"}
-    assert model_round_settings(fast) == (True, 500, True, True, 1000, {"precision": "auto", "fused": True})
+    assert model_round_settings(fast) == (True, 500, True, True, 1000, {"lr": 8e-4, "precision": "auto", "fused": True})
     # The paper's own preset keeps the paper's procedure.
     paper = make_config("cai-prio", "FetchPush-v4")
-    assert model_round_settings(paper) == (False, 1000, False, False, None, {"precision": "float32", "fused": False})
+    assert model_round_settings(paper) == (
+        False,
+        1000,
+        False,
+        False,
+        None,
+        {"lr": 8e-4, "precision": "float32", "fused": False},
+    )
 
 
 @pytest.mark.parametrize(("preset", "arm_of"), [("cai-prio-es", "cai-prio"), ("cai-all-es", "cai-all")])
@@ -205,11 +218,18 @@ def test_es_presets_are_the_arms_of_the_fetchpickandplace_runs(preset: str, arm_
     assert config["preset"] == preset
     arm = make_config(arm_of, "FetchPickAndPlace-v4", {"cai": {"early_stopping": True, "rescore_newest_only": 1000}})
     assert {**config, "preset": arm_of} == arm
-    run_dir = REPO / "results" / "sample_efficiency_pickandplace" / "runs" / f"FetchPickAndPlace-v4_{preset}_s0"
+    run_dir = REPO / "tests" / "data" / "preset_runs" / f"FetchPickAndPlace-v4_{preset}_s0"
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     for section in ("agent", "her", "cai", "eval"):
         assert saved[section] == config[section], section
-    assert model_round_settings(config) == (True, 1000, False, False, 1000, {"precision": "float32", "fused": False})
+    assert model_round_settings(config) == (
+        True,
+        1000,
+        False,
+        False,
+        1000,
+        {"lr": 8e-4, "precision": "float32", "fused": False},
+    )
 
 
 def test_preset_table_matches_the_docs() -> None:
@@ -258,8 +278,9 @@ def test_preset_effective_configuration_and_components(preset: str) -> None:
     assert _has_wrapper(training.make_env_factory(ENV, 0, config)(), CAIBonusWrapper) is bonus
     assert not _has_wrapper(training.make_env_factory(ENV, 0, None)(), CAIBonusWrapper)  # evaluation: no bonus
 
-    training_callback, exploration = training.build_cai_callbacks(config)
+    training_callback, diagnostics, exploration = training.build_cai_callbacks(config)
     assert isinstance(training_callback, CAIModelTrainingCallback) is uses_cai
+    assert isinstance(diagnostics, CAIDiagnosticsCallback) is uses_cai
     assert isinstance(exploration, ActiveExplorationCallback)
     assert exploration.eps == (0.3 if active else 0.0)
     assert exploration.random_eps == random_eps
@@ -452,15 +473,15 @@ def test_resume_of_a_run_saved_before_new_keys(
     seen: dict[str, Any] = {}
     original_learn = training._learn
 
-    def spy(config: Any, run_dir_: Path, agent: Any, training_callback: Any, exploration: Any, **kwargs: Any) -> None:
-        seen.update(config=config, callback=training_callback)
-        original_learn(config, run_dir_, agent, training_callback, exploration, **kwargs)
+    def spy(config: Any, run_dir_: Path, agent: Any, cai_callbacks: Any, **kwargs: Any) -> None:
+        seen.update(config=config, callback=cai_callbacks[0])
+        original_learn(config, run_dir_, agent, cai_callbacks, **kwargs)
 
     monkeypatch.setattr(training, "_learn", spy)
     code, _, err = run_cli(["train", "--resume", str(run_dir), "--episodes", "25", "--no-progress-bar"], capsys)
     assert code == 0, err
     assert seen["config"]["cai"]["validation_every"] == 1_000 and seen["config"]["cai"]["patience"] == 2
-    assert seen["callback"].validation_every == 1_000 and seen["callback"].n_actions == 6
+    assert seen["callback"].round_settings.validation_every == 1_000 and seen["callback"].scorer_kwargs["n_actions"] == 6
     assert seen["callback"].validate_first is False  # runs from before the key keep their behaviour
     assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 25
 
@@ -503,7 +524,8 @@ def test_resume_loses_nothing(
     start: dict[str, Any] = {}
     original_learn = training._learn
 
-    def spy(config: Any, run_dir_: Path, agent: Any, training_callback: Any, exploration: Any, **kwargs: Any) -> None:
+    def spy(config: Any, run_dir_: Path, agent: Any, cai_callbacks: Any, **kwargs: Any) -> None:
+        training_callback = cai_callbacks[0]
         buffer, norm = agent.replay_buffer, agent.get_vec_normalize_env()
         start.update(
             agent=agent,
@@ -519,7 +541,7 @@ def test_resume_loses_nothing(
             cai_episodes=training_callback.n_episodes,
             cai_rounds=training_callback.n_rounds,
         )
-        original_learn(config, run_dir_, agent, training_callback, exploration, **kwargs)
+        original_learn(config, run_dir_, agent, cai_callbacks, **kwargs)
 
     monkeypatch.setattr(training, "_learn", spy)
     code, _, err = run_cli(["train", "--resume", str(run_dir), "--episodes", "30", "--no-progress-bar"], capsys)

@@ -13,9 +13,10 @@ from stable_baselines3.common.save_util import load_from_zip_file
 
 import sb3_cai
 from sb3_cai import cli, training
+from sb3_cai.components import q_target_clip_bounds, uses_regularized_ddpg
 from sb3_cai.config import ConfigError, parse_overrides
 from sb3_cai.ddpg import RegularizedDDPG, sparse_return_bounds
-from sb3_cai.presets import make_config, q_target_clip_bounds, uses_regularized_ddpg
+from sb3_cai.presets import make_config
 
 
 def bit_env() -> FloatBits:

@@ -231,10 +231,11 @@ def test_an_env_that_cannot_replay_its_reset_starts_a_new_episode_with_a_warning
 def test_label_diagnostics_leave_the_scorers_generator_as_it_was() -> None:
     """Scoring the labelled window (ROC-AUC / AP after each round) must not change what training draws next."""
     from sb3_cai import CAIModel, CAIModelTrainingCallback, CAIScorer
+    from sb3_cai.callbacks import CAIDiagnosticsCallback
 
     model = CAIModel(3, 2, 1, hidden_sizes=(8, 8))
     scorer = CAIScorer(model, spaces.Box(-1.0, 1.0, (2,), np.float32), n_actions=4, seed=0)
-    callback = CAIModelTrainingCallback(scorer=scorer, seed=0)
+    callback = CAIDiagnosticsCallback(CAIModelTrainingCallback(scorer=scorer, seed=0))
     rng = np.random.default_rng(1)
     for index in range(20):
         callback._labelled_obs.append(rng.normal(size=3).astype(np.float32))

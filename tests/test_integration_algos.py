@@ -84,7 +84,10 @@ def make_algo(algo: type[OffPolicyAlgorithm], env: VecEnv, episode_steps: int, s
 def make_callbacks(target_scale: float = 1.0) -> tuple[CAIModelTrainingCallback, ActiveExplorationCallback]:
     schedule = CAITrainingSchedule(phases=[(0, 10, 0.0), (4, 10, 0.25)], first_round=2, train_every=2, end=None, batch_size=32)
     training = CAIModelTrainingCallback(
-        schedule=schedule, model_kwargs=dict(hidden_sizes=(32, 32)), target_scale=target_scale, n_actions=4, seed=0
+        schedule=schedule,
+        model_kwargs=dict(hidden_sizes=(32, 32), target_scale=target_scale),
+        scorer_kwargs=dict(n_actions=4),
+        seed=0,
     )
     return training, ActiveExplorationCallback(eps=0.3, random_eps=0.2, seed=0)
 

@@ -21,8 +21,10 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
-from sb3_cai.presets import PRESETS, make_config, uses_cai_model
+from sb3_cai.components import uses_cai_model
+from sb3_cai.presets import PRESETS, make_config
 from sb3_cai.schedule import CAITrainingSchedule
+from sb3_cai.training import episode_length
 from sb3_cai.wrappers import CAIBonusWrapper
 from sb3_cai.zoo import ZOO_ENVS
 
@@ -46,7 +48,8 @@ def zoo_eval(expression: str) -> Any:
 
 
 def callbacks_of(params: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    return {name: kwargs for entry in params.get("callback", []) for name, kwargs in entry.items()}
+    entries = [entry if isinstance(entry, dict) else {entry: {}} for entry in params.get("callback", [])]
+    return {name: kwargs for entry in entries for name, kwargs in entry.items()}
 
 
 # --------------------------------------------------------------------------------------------- the modules
@@ -56,7 +59,9 @@ def callbacks_of(params: dict[str, Any]) -> dict[str, dict[str, Any]]:
 def test_preset_module_matches_the_preset(preset: str) -> None:
     hyperparams = importlib.import_module(module_name(preset)).hyperparams
     assert set(hyperparams) == set(ZOO_ENVS)
-    for env_id, horizon in ZOO_ENVS.items():
+    for env_id in ZOO_ENVS:
+        horizon = episode_length(env_id)
+        assert horizon == {"OneDSlide-v0": 30}.get(env_id, 50)  # the env specs' time limits
         config = make_config(preset, env_id)
         params = hyperparams[env_id]
         agent, cai = config["agent"], config["cai"]
@@ -80,7 +85,7 @@ def test_preset_module_matches_the_preset(preset: str) -> None:
             assert buffer_class is CAIHerReplayBuffer
             assert buffer_kwargs["prioritization"] == cai["prioritization"]
             training = callbacks[TRAINING]
-            assert training["target_scale"] == (1.0 if env_id == ENV else 50.0)
+            assert training["model_kwargs"]["target_scale"] == (1.0 if env_id == ENV else 50.0)
             assert training["model_kwargs"]["hidden_sizes"] == cai["hidden_sizes"]
             schedule = CAITrainingSchedule.from_dict(training["schedule"])
             assert schedule.phases == CAITrainingSchedule.from_phases(cai["schedule"]).phases

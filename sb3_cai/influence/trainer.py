@@ -1,12 +1,18 @@
-"""Fit the CAI forward model by Gaussian maximum likelihood, on arrays or on a replay buffer's transitions."""
+"""Fit the CAI forward model by Gaussian maximum likelihood, on arrays or on a replay buffer's transitions, and run
+the model rounds of an RL run (:meth:`CAIModelTrainer.train_round`: the schedule's minibatch mix, optional early
+stopping on held-out episodes and restoring the best weights)."""
 
+import copy
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_cai.config import PRECISIONS, CAISettings, check_setting
+from sb3_cai.episodes import episode_cells
 from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_transition_indices, valid_transition_indices
 from sb3_cai.influence.model import gaussian_nll
 from sb3_cai.influence.utils import module_mode
@@ -16,10 +22,45 @@ _EVAL_BATCH = 16_384
 
 IndexSampler = Callable[[int], np.ndarray]
 
-#: Arithmetic of the training forward pass: ``"float32"`` (the paper), ``"bfloat16"`` (autocast: matrix products in
-#: bfloat16 with float32 weights, optimizer state and loss), or ``"auto"`` (bfloat16 where the device computes it
-#: natively, float32 elsewhere: :func:`resolve_precision`).
-PRECISIONS = ("float32", "bfloat16", "auto")
+__all__ = ["PRECISIONS", "CAIModelTrainer", "RoundSettings", "has_native_bfloat16", "resolve_precision", "supports_fused_adam"]
+
+
+@dataclass(frozen=True)
+class RoundSettings:
+    """
+    How :meth:`CAIModelTrainer.train_round` runs a round beyond the schedule's minibatch count and mix.
+
+    :param early_stopping: stop a round early when the validation NLL (on ``validation_size`` transitions of
+        held-out episodes, evaluated every ``validation_every`` minibatches) has not improved by ``min_delta`` for
+        ``patience`` checks. Off by default (the paper trains the full round)
+    :param validation_every: minibatches between validation checks
+    :param validate_first: also evaluate the validation NLL before the round's first minibatch and count the first
+        check against it, so that a round whose (warm-started) model is already as good as it gets stops after
+        ``patience`` checks instead of ``patience + 1``
+    :param restore_best: end a round with the weights (and BatchNorm statistics) of its best validation check
+        instead of the last ones. With ``validate_first`` the best can be the model before the round: the round then
+        leaves the model unchanged (its ``model_unchanged`` metric is 1)
+    :param validation_size: transitions in the validation slice
+    :param patience: checks without improvement before stopping
+    :param min_delta: improvement of the validation NLL that counts
+    :param holdout_every: every ``holdout_every``-th finished episode is held out of training for good (so that the
+        validation NLL measures generalization); 20 keeps 5 % of the data aside
+    """
+
+    early_stopping: bool = CAISettings.early_stopping
+    validation_every: int = CAISettings.validation_every
+    validate_first: bool = CAISettings.validate_first
+    restore_best: bool = CAISettings.restore_best
+    validation_size: int = CAISettings.validation_size
+    patience: int = CAISettings.patience
+    min_delta: float = CAISettings.min_delta
+    holdout_every: int = 20
+
+    def __post_init__(self) -> None:
+        for name in ("validation_every", "validation_size", "patience", "min_delta"):
+            check_setting(CAISettings, name, getattr(self, name))
+        if self.holdout_every < 2:
+            raise ValueError(f"holdout_every must be >= 2, got {self.holdout_every}")
 
 
 def has_native_bfloat16(device: th.device | str) -> bool:
@@ -41,8 +82,7 @@ def has_native_bfloat16(device: th.device | str) -> bool:
 
 
 def _check_precision(precision: str) -> None:
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    check_setting(CAISettings, "model_precision", precision)
 
 
 def resolve_precision(precision: str, device: th.device | str) -> str:
@@ -113,20 +153,19 @@ class CAIModelTrainer:
     def __init__(
         self,
         model: nn.Module,
-        lr: float = 8e-4,
+        lr: float = CAISettings.model_lr,
         betas: tuple[float, float] = (0.9, 0.9),
-        batch_size: int = 500,
+        batch_size: int = CAISettings.model_batch_size,
         device: th.device | str | None = None,
         seed: int | None = None,
         logger: Any | None = None,
-        precision: str = "float32",
-        fused: bool | None = False,
+        precision: str = CAISettings.model_precision,
+        fused: bool | None = CAISettings.model_fused_adam,
     ) -> None:
         _check_precision(precision)  # before anything is built
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
             raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
-        if lr <= 0:
-            raise ValueError(f"lr must be positive, got {lr}")
+        check_setting(CAISettings, "model_lr", lr)
         if device is not None:
             model.to(device)
         self.model = model
@@ -145,6 +184,9 @@ class CAIModelTrainer:
         self.logger = logger
         self.n_updates = 0
         self._rng = np.random.default_rng(seed)
+        # Early-stopped rounds draw each chunk's pool of transitions from a generator of their own, so that the
+        # minibatch stream of a round without early stopping is the same whatever the round settings.
+        self._pool_rng = np.random.default_rng(seed)
         self.obs_dim: int = int(model.obs_dim)  # type: ignore[arg-type]
         self.action_dim: int = int(model.action_dim)  # type: ignore[arg-type]
         self.target_scale = float(getattr(model, "target_scale", 1.0))
@@ -153,6 +195,11 @@ class CAIModelTrainer:
     def rng(self) -> np.random.Generator:
         """The trainer's own generator of minibatch indices (checkpoints save its state)."""
         return self._rng
+
+    @property
+    def pool_rng(self) -> np.random.Generator:
+        """The generator of an early-stopped round's chunk pools (checkpoints save its state)."""
+        return self._pool_rng
 
     def load_optimizer_state(self, state: dict[str, Any]) -> None:
         """
@@ -250,6 +297,111 @@ class CAIModelTrainer:
             return np.concatenate([uniform, recent])
 
         return self._fit(data, n_batches, sample, batch_size)
+
+    def train_round(
+        self,
+        buffer: Any,
+        n_batches: int,
+        recent_fraction: float = 0.0,
+        recent_episodes: int = CAISettings.recent_episodes,
+        settings: RoundSettings | None = None,
+    ) -> dict[str, float]:
+        """
+        One model round of an RL run on a CAI replay buffer: ``n_batches`` minibatches with the schedule's mix, or with
+        early stopping (``settings``) fewer.
+
+        :param buffer: A :class:`~sb3_cai.buffers.CAIHerReplayBuffer` (its table of finished episodes is read).
+        :param n_batches: Minibatches of the round (the schedule's).
+        :param recent_fraction: Share of every minibatch from the newest ``recent_episodes`` episodes.
+        :param recent_episodes: Size of the recent pool.
+        :param settings: Early stopping and what it keeps; ``None``: :class:`RoundSettings` defaults (the full round).
+        :return: ``model_nll``, ``model_mse``, ``n_batches`` and, with early stopping, ``val_nll``/``val_mse`` (with
+            ``restore_best`` also ``last_val_nll``, ``kept_batches``, ``model_unchanged``).
+        """
+        settings = settings if settings is not None else RoundSettings()
+        if not settings.early_stopping:
+            result = self.fit_replay_buffer(
+                buffer, n_batches, recent_fraction=recent_fraction, recent_episodes=recent_episodes
+            )
+            return {"model_nll": result["nll"], "model_mse": result["mse"], "n_batches": float(n_batches)}
+        return self._train_round_early_stopping(buffer, n_batches, recent_fraction, recent_episodes, settings)
+
+    def _train_round_early_stopping(
+        self, buffer: Any, n_batches: int, recent_fraction: float, recent_episodes: int, settings: RoundSettings
+    ) -> dict[str, float]:
+        """
+        Train in chunks of ``validation_every`` minibatches and stop once the NLL on held-out episodes stops improving.
+
+        Held-out episodes are those whose finishing number is a multiple of ``holdout_every`` (stable across rounds, so
+        they are never trained on); the newest ``validation_size`` of their transitions form the validation slice.
+        Minibatches keep the schedule's mixture (``recent_fraction`` from the newest ``recent_episodes`` episodes):
+        each chunk's ``validation_every × batch_size`` indices are drawn from it and :meth:`fit` resamples minibatches
+        uniformly from that draw, so every sample still follows the mixture.
+        """
+        table = buffer.episode_scores()  # oldest first
+        held_out = table.episode_ids % settings.holdout_every == 0
+        if held_out.all() or not held_out.any():
+            held_out = np.zeros_like(held_out)
+            held_out[-1] = len(held_out) > 1  # fall back to the newest episode when the rule selects none / all
+        rows, envs = episode_cells(table.start_rows, table.env_indices, table.lengths, buffer.buffer_size)
+        episode_of = np.repeat(np.arange(len(table.lengths)), table.lengths)
+        obs, actions, delta = gather_transitions(buffer, rows, envs)
+        val_mask = held_out[episode_of]
+        val_positions = np.flatnonzero(val_mask)[-settings.validation_size :]
+        train_positions = np.flatnonzero(~val_mask)
+        # The recent pool: training transitions of the newest `recent_episodes` episodes (the table is oldest first).
+        recent_cut = max(len(table.lengths) - recent_episodes, 0)
+        recent_positions = train_positions[episode_of[train_positions] >= recent_cut]
+        val = (obs[val_positions], actions[val_positions], delta[val_positions])
+
+        n_recent = round(recent_fraction * self.batch_size) if len(recent_positions) > 0 else 0
+        best, bad_checks, done = np.inf, 0, 0
+        result: dict[str, float] = {}
+        val_result: dict[str, float] = {}
+        best_val: dict[str, float] = {}
+        best_state: dict[str, th.Tensor] | None = None
+        best_done = -1  # minibatches behind the best check (0: the model before the round); -1: no check yet
+        if settings.validate_first:
+            val_result = best_val = self.evaluate(*val)
+            best, best_done = val_result["nll"], 0
+            if settings.restore_best:
+                best_state = copy.deepcopy(self.model.state_dict())
+        while done < n_batches:
+            chunk = min(settings.validation_every, n_batches - done)
+            size = chunk * self.batch_size
+            picks = [train_positions[self._pool_rng.integers(0, len(train_positions), size=size - chunk * n_recent)]]
+            if n_recent > 0:
+                picks.append(recent_positions[self._pool_rng.integers(0, len(recent_positions), size=chunk * n_recent)])
+            index = np.concatenate(picks)
+            result = self.fit(obs[index], actions[index], delta[index], chunk)
+            done += chunk
+            val_result = self.evaluate(*val)
+            if val_result["nll"] < best - settings.min_delta:
+                best, bad_checks, best_val, best_done = val_result["nll"], 0, val_result, done
+                if settings.restore_best:
+                    best_state = copy.deepcopy(self.model.state_dict())
+            else:
+                bad_checks += 1
+                if bad_checks >= settings.patience:
+                    break
+        metrics = {
+            "model_nll": result["nll"],
+            "model_mse": result["mse"],
+            "val_nll": val_result["nll"],
+            "val_mse": val_result["mse"],
+            "n_batches": float(done),
+        }
+        if settings.restore_best and best_state is not None:
+            if best_done != done:
+                self.model.load_state_dict(best_state)
+            metrics.update(
+                val_nll=best_val["nll"],
+                val_mse=best_val["mse"],
+                last_val_nll=val_result["nll"],
+                kept_batches=float(best_done),
+                model_unchanged=float(best_done == 0),
+            )
+        return metrics
 
     def _fit(
         self,

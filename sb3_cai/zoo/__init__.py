@@ -20,77 +20,60 @@ from __future__ import annotations
 
 from typing import Any
 
+from sb3_cai.components import run_components
 from sb3_cai.config import Config, ConfigError
-from sb3_cai.presets import (
-    bonus_wrapper_kwargs,
-    exploration_callback_kwargs,
-    make_config,
-    training_callback_kwargs,
-    uses_cai_model,
-    uses_regularized_ddpg,
-)
+from sb3_cai.presets import make_config
 
 #: What the zoo dicts change relative to the presets: plain SB3 DDPG (see the module docstring).
 ZOO_OVERRIDES: dict[str, Any] = {"agent": {"action_l2_penalty": 0.0, "q_target_clip": None}}
 
-#: The envs that get hyperparameters (FetchRotTable and 1D-Slide need ``--gym-packages cai_envs``).
-ZOO_ENVS: dict[str, int] = {
-    "FetchPush-v4": 50,
-    "FetchPickAndPlace-v4": 50,
-    "FetchRotTable-v0": 50,
-    "OneDSlide-v0": 30,
-}
+#: The envs that get hyperparameters (FetchRotTable and 1D-Slide need ``--gym-packages cai_envs``); their episode
+#: lengths come from their gymnasium specs.
+ZOO_ENVS: tuple[str, ...] = ("FetchPush-v4", "FetchPickAndPlace-v4", "FetchRotTable-v0", "OneDSlide-v0")
 
 
 def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
-    """The zoo's hyperparameter entry of one env for an effective sb3-cai configuration.
+    """The zoo's hyperparameter entry of one env for an effective sb3-cai configuration (from
+    :func:`sb3_cai.components.run_components`, as ``sb3-cai train`` builds it), written in the zoo's format.
 
     :param config: A configuration from :func:`sb3_cai.presets.make_config`.
     :param horizon: The env's episode length.
     """
-    if uses_regularized_ddpg(config):
+    components = run_components(config, horizon)
+    if components.algo == "regularized_ddpg":
         raise ConfigError(
             "agent.action_l2_penalty / agent.q_target_clip need sb3_cai.RegularizedDDPG, which rl-zoo3's fixed --algo "
             "table cannot load; train such runs with `sb3-cai train`"
         )
-    agent, her, cai = config["agent"], config["her"], config["cai"]
-    n_sampled_goal = her["n_sampled_goal"] if her["enabled"] else 0
-    buffer_kwargs = f"n_sampled_goal={n_sampled_goal}, goal_selection_strategy={her['goal_selection_strategy']!r}"
-    if uses_cai_model(config):
-        # The class name keeps "HerReplayBuffer" in it: the zoo's enjoy script checks for that substring.
-        buffer_class = "importlib.import_module('sb3_cai').CAIHerReplayBuffer"
-        buffer_kwargs += f", prioritization={cai['prioritization']!r}, alpha={cai['alpha']!r}"
-    else:
-        buffer_class = "HerReplayBuffer"
+    agent = components.agent_kwargs
+    buffer_kwargs = ", ".join(f"{key}={value!r}" for key, value in components.buffer_kwargs.items())
+    # The class name keeps "HerReplayBuffer" in it: the zoo's enjoy script checks for that substring.
+    buffer_class = "importlib.import_module('sb3_cai').CAIHerReplayBuffer" if components.cai_buffer else "HerReplayBuffer"
     params: dict[str, Any] = {
         "n_timesteps": config["episodes"] * horizon,
         "policy": "MultiInputPolicy",
-        "learning_rate": agent["learning_rate"],
-        "buffer_size": agent["buffer_size"],
-        "batch_size": agent["batch_size"],
-        "gamma": agent["gamma"],
-        "tau": agent["tau"],
-        "learning_starts": agent["warmup_episodes"] * horizon,
-        "train_freq": [1, "episode"],
+        **{key: agent[key] for key in ("learning_rate", "buffer_size", "batch_size", "gamma", "tau", "learning_starts")},
+        "train_freq": list(agent["train_freq"]),
         "gradient_steps": agent["gradient_steps"],
-        "noise_type": "normal",
-        "noise_std": agent["action_noise_sigma"],
-        "policy_kwargs": f"dict(net_arch={list(agent['net_arch'])!r})",
-        "replay_buffer_class": buffer_class,
-        "replay_buffer_kwargs": f"dict({buffer_kwargs})",
-        "monitor_kwargs": "dict(info_keywords=('is_success',))",
     }
-    if agent["norm_obs"]:
-        params["normalize"] = f"dict(norm_obs=True, norm_reward=False, clip_obs={agent['clip_obs']!r})"
-    bonus = bonus_wrapper_kwargs(config)
-    if bonus is not None:
-        params["env_wrapper"] = [{"sb3_cai.wrappers.CAIBonusWrapper": bonus}]
-    callbacks: list[dict[str, Any]] = []
-    if uses_cai_model(config):
-        callbacks.append({"sb3_cai.callbacks.CAIModelTrainingCallback": training_callback_kwargs(config)})
-    exploration = exploration_callback_kwargs(config)
-    if exploration is not None:
-        callbacks.append({"sb3_cai.callbacks.ActiveExplorationCallback": exploration})
+    if components.action_noise_sigma is not None:
+        params.update(noise_type="normal", noise_std=components.action_noise_sigma)
+    params.update(
+        policy_kwargs=f"dict(net_arch={agent['policy_kwargs']['net_arch']!r})",
+        replay_buffer_class=buffer_class,
+        replay_buffer_kwargs=f"dict({buffer_kwargs})",
+        monitor_kwargs="dict(info_keywords=('is_success',))",
+    )
+    if config["agent"]["norm_obs"]:
+        params["normalize"] = f"dict(norm_obs=True, norm_reward=False, clip_obs={config['agent']['clip_obs']!r})"
+    if components.bonus_kwargs is not None:
+        params["env_wrapper"] = [{"sb3_cai.wrappers.CAIBonusWrapper": components.bonus_kwargs}]
+    callbacks: list[dict[str, Any] | str] = []
+    if components.training_kwargs is not None:
+        callbacks.append({"sb3_cai.callbacks.CAIModelTrainingCallback": components.training_kwargs})
+        callbacks.append("sb3_cai.callbacks.CAIDiagnosticsCallback")  # as sb3-cai train logs them
+    if components.exploration_kwargs is not None:
+        callbacks.append({"sb3_cai.callbacks.ActiveExplorationCallback": components.exploration_kwargs})
     if callbacks:
         params["callback"] = callbacks
     return params
@@ -101,5 +84,8 @@ def zoo_hyperparams(preset: str) -> dict[str, dict[str, Any]]:
 
     :param preset: One of :data:`sb3_cai.presets.PRESETS`.
     """
-    configs = {env_id: make_config(preset, env_id, ZOO_OVERRIDES) for env_id in ZOO_ENVS}
-    return {env_id: zoo_env_hyperparams(configs[env_id], horizon) for env_id, horizon in ZOO_ENVS.items()}
+    from sb3_cai.training import episode_length
+
+    return {
+        env_id: zoo_env_hyperparams(make_config(preset, env_id, ZOO_OVERRIDES), episode_length(env_id)) for env_id in ZOO_ENVS
+    }
