@@ -101,7 +101,8 @@ class CAITrainingSchedule:
     @classmethod
     def from_phases(cls, phases: Iterable[Sequence[float] | TrainingPhase], **kwargs: Any) -> "CAITrainingSchedule":
         """
-        Build a schedule from ``[start_episode, n_batches, recent_fraction]`` rows (e.g. :data:`~sb3_cai.config.PAPER_SCHEDULE`).
+        Build a schedule from ``[start_episode, n_batches, recent_fraction]`` rows, e.g.
+        :data:`sb3_cai.config.PAPER_SCHEDULE`.
 
         :param phases: the rows
         :param kwargs: the other fields of :class:`CAITrainingSchedule`
