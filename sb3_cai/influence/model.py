@@ -180,8 +180,10 @@ class CAIModel(nn.Module):
         return layer
 
     def get_constructor_kwargs(self) -> dict[str, Any]:
-        """:return: The constructor arguments, enough to rebuild this model with :meth:`from_kwargs` (a copy,
-        JSON-friendly: the activation is stored by name)."""
+        """
+        :return: The constructor arguments, enough to rebuild this model with :meth:`from_kwargs` (a copy,
+            JSON-friendly: the activation is stored by name).
+        """
         return dict(self._kwargs)
 
     @classmethod
