@@ -27,7 +27,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_cai.buffers import CAIHerReplayBuffer
-from sb3_cai.config import CAISettings
+from sb3_cai.config import CAISettings, check_exploration_probabilities, check_setting
 from sb3_cai.exploration import SampleActionHook
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
@@ -81,7 +81,7 @@ class CAIModelTrainingCallback(BaseCallback):
     Logged under ``cai/`` (SB3 logger, so TensorBoard shows them): ``model_nll``, ``model_mse`` (train),
     ``val_nll``/``val_mse`` (with early stopping), ``last_val_nll``/``kept_batches``/``model_unchanged`` (with
     ``restore_best``), ``n_batches``, ``round``, ``episodes``, ``train_seconds``, ``rescore_seconds``, ``n_rescored``,
-    ``score_mean``/``score_p50``/``score_p90``/``score_p99``/``score_max`` and ``priority_top1pct_share`` (sampling
+    ``score_mean``/``score_p50``/``score_p90``/``score_p99``/``score_max`` and ``top1pct_priority_mass`` (sampling
     mass of the top 1 % episodes). :class:`CAIDiagnosticsCallback` adds more.
 
     :param cai_model: forward model to train; built from the env when ``None`` (``model`` is SB3's algorithm here)
@@ -553,10 +553,8 @@ class ActiveExplorationCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
-        if not (0.0 <= eps <= 1.0 and 0.0 <= random_eps <= 1.0 and eps + random_eps <= 1.0 + 1e-12):
-            raise ValueError(f"Need 0 <= eps, random_eps and eps + random_eps <= 1, got eps={eps}, random_eps={random_eps}")
-        if n_candidates is not None and n_candidates < 1:
-            raise ValueError(f"n_candidates must be >= 1, got {n_candidates}")
+        check_exploration_probabilities(eps, random_eps)
+        check_setting(CAISettings, "n_candidates", n_candidates)  # one candidate would be no choice at all
         self.eps = float(eps)
         self.random_eps = float(random_eps)
         self.scorer = scorer

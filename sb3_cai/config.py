@@ -68,6 +68,9 @@ def _at_least(low: int) -> Rule:
 
 
 _positive = Rule(lambda v: v > 0, "> 0")
+_success_rate = Rule(
+    lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1, "null or a success rate in (0, 1]"
+)
 _probability = Rule(lambda v: 0 <= v <= 1, "in [0, 1]")
 _unit_open_low = Rule(lambda v: 0 < v <= 1, "in (0, 1]")
 
@@ -194,7 +197,7 @@ class CAISettings:
     min_var: float = setting(1e-8, _positive)
     max_var: float = 200.0
     model_lr: float = setting(8e-4, _positive)
-    model_batch_size: int = setting(500, _at_least(1))
+    model_batch_size: int = setting(500, _at_least(2))  # the model's input BatchNorm needs batch statistics
     model_precision: str = setting("float32", _one_of(*PRECISIONS))
     model_fused_adam: bool = False
     train_every: int = setting(100, _at_least(1))
@@ -225,7 +228,7 @@ class EvalSettings:
 
     every_episodes: int = setting(200, _at_least(1))
     n_episodes: int = setting(100, _at_least(0))
-    stop_at_success: float | None = None
+    stop_at_success: float | None = setting(None, _success_rate)
     stop_consecutive: int = setting(1, _at_least(1))
 
 
@@ -488,15 +491,15 @@ def validate_config(config: Config) -> None:
         if not sizes or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in sizes):
             raise ConfigError(f"Configuration value {key}={sizes!r} must be a list of positive integers")
     _validate_schedule(cai)
-    _validate_stop_at_success(config)
+    try:
+        check_stop_at_success(config["eval"]["stop_at_success"], config["eval"]["n_episodes"])
+        if cai["active"]:
+            check_exploration_probabilities(cai["active_eps"], agent["random_eps"])
+    except ValueError as error:
+        raise ConfigError(str(error).replace("eps=", "cai.active_eps=").replace("random_eps=", "agent.random_eps=")) from None
     newest = cai["rescore_newest_only"]
     if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
         raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
-    if cai["active"] and cai["active_eps"] + agent["random_eps"] > 1:
-        raise ConfigError(
-            f"cai.active_eps + agent.random_eps = {cai['active_eps'] + agent['random_eps']} "
-            "exceeds 1 (both are per-step probabilities)"
-        )
     if cai["bonus"] is False and cai["extrinsic_scale"] != 1.0:
         raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")
 
@@ -514,12 +517,26 @@ def _validate_schedule(cai: Config) -> None:
         raise ConfigError(f"Configuration value cai.schedule={schedule!r}: {error}") from error
 
 
-def _validate_stop_at_success(config: Config) -> None:
-    """``eval.stop_at_success``: null or a success rate in (0, 1], and only with evaluations."""
-    stop = config["eval"]["stop_at_success"]
-    if stop is None:
-        return
-    if isinstance(stop, bool) or not isinstance(stop, (int, float)) or not 0 < stop <= 1:
-        raise ConfigError(f"Configuration value eval.stop_at_success={stop!r} must be null or a success rate in (0, 1]")
-    if config["eval"]["n_episodes"] == 0:
-        raise ConfigError("eval.stop_at_success needs evaluations (eval.n_episodes > 0)")
+def check_stop_at_success(stop_at_success: float | None, n_eval_episodes: int) -> None:
+    """``stop_at_success`` needs evaluations (the rule of :class:`~sb3_cai.evaluation.EpisodeEvalCallback` and of
+    ``eval.stop_at_success``); raise ``ValueError``.
+
+    :param stop_at_success: the success rate that stops training, or ``None``
+    :param n_eval_episodes: test episodes per evaluation
+    """
+    if stop_at_success is not None and n_eval_episodes < 1:
+        raise ValueError("eval.stop_at_success needs evaluations (eval.n_episodes > 0)")
+
+
+def check_exploration_probabilities(eps: float, random_eps: float) -> None:
+    """Active and random actions are per-step probabilities of one draw: each in [0, 1] and together at most 1 (the
+    rule of :class:`~sb3_cai.callbacks.ActiveExplorationCallback` and of ``cai.active_eps`` + ``agent.random_eps``);
+    raise ``ValueError``.
+
+    :param eps: probability of an active action
+    :param random_eps: probability of a uniform random action
+    """
+    check_setting(CAISettings, "active_eps", eps)
+    check_setting(AgentSettings, "random_eps", random_eps)
+    if eps + random_eps > 1 + 1e-12:
+        raise ValueError(f"eps={eps} + random_eps={random_eps} exceeds 1 (both are per-step probabilities)")

@@ -21,6 +21,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization
 
+from sb3_cai.config import EvalSettings, check_setting, check_stop_at_success
 from sb3_cai.replay_diagnostics import action_saturation
 
 RESULT_FIELDS = ("episode", "timesteps", "success_rate", "mean_return", "wall_time_s")
@@ -133,23 +134,23 @@ class EpisodeEvalCallback(BaseCallback):
     def __init__(
         self,
         eval_env: VecEnv,
-        eval_every: int = 200,
-        n_eval_episodes: int = 100,
+        eval_every: int = EvalSettings.every_episodes,
+        n_eval_episodes: int = EvalSettings.n_episodes,
         results_path: str | Path | None = None,
         episodes_done: int = 0,
-        stop_at_success: float | None = None,
-        stop_consecutive: int = 1,
+        stop_at_success: float | None = EvalSettings.stop_at_success,
+        stop_consecutive: int = EvalSettings.stop_consecutive,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        if eval_every < 1:
-            raise ValueError(f"eval_every must be >= 1, got {eval_every}")
-        if stop_at_success is not None and not 0 < stop_at_success <= 1:
-            raise ValueError(f"stop_at_success must be None or a success rate in (0, 1], got {stop_at_success}")
-        if stop_consecutive < 1:
-            raise ValueError(f"stop_consecutive must be >= 1, got {stop_consecutive}")
-        if stop_at_success is not None and n_eval_episodes < 1:
-            raise ValueError("stop_at_success needs evaluations (n_eval_episodes >= 1)")
+        for name, value in (
+            ("every_episodes", eval_every),
+            ("n_episodes", n_eval_episodes),
+            ("stop_at_success", stop_at_success),
+            ("stop_consecutive", stop_consecutive),
+        ):
+            check_setting(EvalSettings, name, value)
+        check_stop_at_success(stop_at_success, n_eval_episodes)
         self.stop_at_success = stop_at_success
         self.stop_consecutive = stop_consecutive
         self.stopped = False

@@ -175,10 +175,20 @@ def test_random_and_active_shares_combine() -> None:
     assert stats.binomtest(active.n_random, n_steps, 0.3).pvalue > 1e-3
 
 
-@pytest.mark.parametrize("eps, random_eps", [(-0.1, 0.0), (0.6, 0.6), (0.0, 1.1)])
-def test_invalid_eps(eps: float, random_eps: float) -> None:
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(
+    "eps, random_eps, message",
+    [(-0.1, 0.0, "active_eps must be in"), (0.6, 0.6, "exceeds 1"), (0.0, 1.1, "random_eps must be in")],
+)
+def test_invalid_eps(eps: float, random_eps: float, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
         ActiveExplorationCallback(eps=eps, random_eps=random_eps)
+
+
+@pytest.mark.parametrize("n_candidates", [0, 1])
+def test_fewer_than_two_candidates_is_an_error_at_construction(n_candidates: int) -> None:
+    """One candidate is no choice: refused when the callback is made, not at the first active action."""
+    with pytest.raises(ValueError, match="n_candidates must be >= 2"):
+        ActiveExplorationCallback(eps=0.3, n_candidates=n_candidates)
 
 
 class PredictProbe(BaseCallback):

@@ -163,8 +163,9 @@ class CAIModelTrainer:
         fused: bool | None = CAISettings.model_fused_adam,
     ) -> None:
         _check_precision(precision)  # before anything is built
-        if not isinstance(batch_size, (int, np.integer)) or batch_size < 2:
-            raise ValueError(f"batch_size must be an integer >= 2 (BatchNorm needs batch statistics), got {batch_size!r}")
+        if not isinstance(batch_size, (int, np.integer)):
+            raise ValueError(f"batch_size must be an integer, got {batch_size!r}")
+        check_setting(CAISettings, "model_batch_size", batch_size)  # BatchNorm needs batch statistics
         check_setting(CAISettings, "model_lr", lr)
         if device is not None:
             model.to(device)
@@ -413,8 +414,7 @@ class CAIModelTrainer:
         if not isinstance(n_batches, (int, np.integer)) or n_batches < 1:
             raise ValueError(f"n_batches must be a positive integer, got {n_batches!r}")
         batch_size = self.batch_size if batch_size is None else batch_size
-        if batch_size < 2:
-            raise ValueError(f"batch_size must be >= 2 (BatchNorm needs batch statistics), got {batch_size}")
+        check_setting(CAISettings, "model_batch_size", batch_size)
         obs, actions, target = data
         nll_sum = th.zeros((), device=self.device, dtype=th.float64)
         mse_sum = th.zeros((), device=self.device, dtype=th.float64)
