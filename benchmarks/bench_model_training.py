@@ -41,7 +41,7 @@ from common import compare_priorities
 from gymnasium import spaces
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from sb3_cai.buffers import episode_cells
+from sb3_cai.episodes import episode_cells
 from sb3_cai.influence import CAIModel, CAIModelTrainer, CAIScorer, buffer_data
 from sb3_cai.replay_diagnostics import moved_steps
 
