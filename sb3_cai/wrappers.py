@@ -65,10 +65,10 @@ class CAIBonusWrapper(gym.Wrapper):
         extrinsic_scale: float = CAISettings.extrinsic_scale,
     ):
         super().__init__(env)
-        for name, value in (("bonus_scale", bonus_scale), ("max_score", max_score)):
-            check_setting(CAISettings, name, value)
         self.bonus_scale = _check_finite("bonus_scale", bonus_scale)
         self.max_score = _check_finite("max_score", max_score)
+        for name, value in (("bonus_scale", self.bonus_scale), ("max_score", self.max_score)):
+            check_setting(CAISettings, name, value)
         self.reward_max = _check_finite("reward_max", reward_max)
         self.extrinsic_scale = _check_finite("extrinsic_scale", extrinsic_scale)
         if self.bonus_scale < 0:
