@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.goal_selection_strategy import GoalSelectionStrategy
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
+from sb3_cai.config import CAISettings
 from sb3_cai.episodes import EpisodeScoreBook, EpisodeTable, episode_cells
 from sb3_cai.priorities import sample_from_cdf, validate_prioritization
 
@@ -167,8 +168,8 @@ class CAIHerReplayBuffer(HerReplayBuffer):
         n_sampled_goal: int = 4,
         goal_selection_strategy: GoalSelectionStrategy | str = "future",
         copy_info_dict: bool = False,
-        prioritization: str = "rank",
-        alpha: float = 1.0,
+        prioritization: str = "rank",  # a CAI buffer prioritizes; the run config's "uniform" means no CAI buffer
+        alpha: float = CAISettings.alpha,
         score_fn: ScoreFn | None = None,
         score_batch_size: int = 4096,
         require_scores: bool = False,

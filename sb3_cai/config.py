@@ -29,6 +29,12 @@ Config = dict[str, Any]
 #: ``"auto"`` (bfloat16 where the device computes it natively; see :func:`sb3_cai.influence.trainer.resolve_precision`).
 PRECISIONS = ("float32", "bfloat16", "auto")
 
+#: Hidden activations of the CAI forward model, by name (:data:`sb3_cai.influence.model.ACTIVATIONS` maps them).
+ACTIVATIONS = ("elu", "gelu", "leaky_relu", "relu", "silu", "tanh")
+
+#: Episode prioritizations of :class:`~sb3_cai.buffers.CAIHerReplayBuffer` (``uniform``: upstream's sampling).
+PRIORITIZATIONS = ("rank", "proportional", "uniform")
+
 #: The paper's model-training schedule (spec §3): ``(first_episode, n_minibatches, recent_fraction)`` per phase;
 #: training stops at :attr:`CAISettings.schedule_end`.
 PAPER_SCHEDULE: tuple[tuple[int, int, float], ...] = (
@@ -178,7 +184,7 @@ class CAISettings:
         everything, the paper) [CAIModelTrainingCallback]
     """
 
-    prioritization: str = setting("uniform", _one_of("rank", "proportional", "uniform"))
+    prioritization: str = setting("uniform", _one_of(*PRIORITIZATIONS))
     alpha: float = setting(1.0, _positive)
     bonus: bool = False
     bonus_scale: float = setting(0.2, _at_least(0))
@@ -191,10 +197,10 @@ class CAISettings:
     n_actions: int = setting(32, _at_least(2))
     target_scale: float = setting(1.0, _positive)
     hidden_sizes: tuple[int, ...] = (256, 256, 256, 256)
-    activation: str = setting("tanh", _one_of("elu", "gelu", "leaky_relu", "relu", "silu", "tanh", ignore_case=True))
+    activation: str = setting("tanh", _one_of(*ACTIVATIONS, ignore_case=True))
     input_norm: bool = True
     spectral_norm_hidden: bool = False
-    min_var: float = setting(1e-8, _positive)
+    min_var: float = 1e-8
     max_var: float = 200.0
     model_lr: float = setting(8e-4, _positive)
     model_batch_size: int = setting(500, _at_least(2))  # the model's input BatchNorm needs batch statistics
@@ -475,8 +481,11 @@ def validate_config(config: Config) -> None:
         if value is not None and not rule.ok(value):
             raise ConfigError(f"Configuration value {key}={value!r} is out of range (must be {rule.expected})")
     agent, cai = config["agent"], config["cai"]
-    if not cai["max_var"] > cai["min_var"]:
-        raise ConfigError(f"Configuration value cai.max_var={cai['max_var']!r} is out of range (must be > cai.min_var)")
+    try:
+        check_variance_range(cai["min_var"], cai["max_var"])
+    except ValueError as error:
+        key = "min_var" if not 0 < cai["min_var"] < 1 else "max_var"
+        raise ConfigError(f"Configuration value cai.{key}={cai[key]!r} is out of range ({error})") from None
     from sb3_cai.components import q_target_clip_bounds, requests_ddpg_regularisers
 
     q_target_clip_bounds(config)  # raises on a malformed value
@@ -487,9 +496,12 @@ def validate_config(config: Config) -> None:
         )
     for key in ("agent.net_arch", "cai.hidden_sizes"):
         section, leaf = key.split(".")
-        sizes = config[section][leaf]
-        if not sizes or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in sizes):
-            raise ConfigError(f"Configuration value {key}={sizes!r} must be a list of positive integers")
+        try:
+            check_layer_sizes(leaf, config[section][leaf])
+        except ValueError:
+            raise ConfigError(
+                f"Configuration value {key}={config[section][leaf]!r} must be a list of positive integers"
+            ) from None
     _validate_schedule(cai)
     try:
         check_stop_at_success(config["eval"]["stop_at_success"], config["eval"]["n_episodes"])
@@ -515,6 +527,32 @@ def _validate_schedule(cai: Config) -> None:
         CAITrainingSchedule.from_phases(schedule, first_round=cai["first_round"], end=cai["schedule_end"])
     except (TypeError, ValueError) as error:
         raise ConfigError(f"Configuration value cai.schedule={schedule!r}: {error}") from error
+
+
+def check_layer_sizes(name: str, sizes: Any) -> None:
+    """Hidden layer sizes: a non-empty sequence of positive integers (the rule of :class:`~sb3_cai.influence.model.CAIModel`
+    and of ``cai.hidden_sizes`` / ``agent.net_arch``); raise ``ValueError``.
+
+    :param name: the argument's name, for the message
+    :param sizes: the sizes
+    """
+    ok = isinstance(sizes, (list, tuple)) and len(sizes) > 0
+    ok = ok and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in sizes)
+    if not ok:
+        raise ValueError(f"{name} must be a non-empty sequence of positive integers, got {sizes!r}")
+
+
+def check_variance_range(min_var: float, max_var: float) -> None:
+    """The forward model's variance bounds: ``0 < min_var < 1 < max_var``, so that its initial variance 1 is reachable
+    (the rule of :class:`~sb3_cai.influence.model.CAIModel` and of ``cai.min_var`` / ``cai.max_var``); raise ``ValueError``.
+
+    :param min_var: lower bound of the predicted variance
+    :param max_var: upper bound of the predicted variance
+    """
+    if not 0.0 < min_var < 1.0 < max_var:
+        raise ValueError(
+            f"need 0 < min_var < 1 < max_var so that the initial variance 1 is reachable, got {min_var}, {max_var}"
+        )
 
 
 def check_stop_at_success(stop_at_success: float | None, n_eval_episodes: int) -> None:

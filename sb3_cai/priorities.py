@@ -11,8 +11,10 @@ from typing import Literal
 
 import numpy as np
 
+from sb3_cai.config import PRIORITIZATIONS, CAISettings, check_setting
+
 PrioritizationMode = Literal["rank", "proportional", "uniform"]
-PRIORITIZATION_MODES: tuple[str, ...] = ("rank", "proportional", "uniform")
+PRIORITIZATION_MODES: tuple[str, ...] = PRIORITIZATIONS
 
 #: Floor added to proportional priorities, so that an episode whose score is zero (or unknown) is still
 #: sampled now and then instead of never (the same role as PER's epsilon).
@@ -30,8 +32,9 @@ def validate_prioritization(prioritization: str, alpha: float) -> None:
         raise ValueError(f"Unknown prioritization mode {prioritization!r}: use one of {list(PRIORITIZATION_MODES)}")
     if not isinstance(alpha, (int, float, np.floating, np.integer)) or isinstance(alpha, bool):
         raise ValueError(f"alpha must be a number, got {alpha!r}")
-    if not np.isfinite(alpha) or alpha <= 0:
-        raise ValueError(f"alpha must be finite and > 0, got {alpha!r}")
+    if not np.isfinite(alpha):
+        raise ValueError(f"alpha must be finite, got {alpha!r}")
+    check_setting(CAISettings, "alpha", alpha)
 
 
 def average_ranks_descending(scores: np.ndarray) -> np.ndarray:

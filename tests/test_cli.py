@@ -482,7 +482,7 @@ def test_resume_of_a_run_saved_before_new_keys(
     assert code == 0, err
     assert seen["config"]["cai"]["validation_every"] == 1_000 and seen["config"]["cai"]["patience"] == 2
     assert seen["callback"].round_settings.validation_every == 1_000 and seen["callback"].scorer_kwargs["n_actions"] == 6
-    assert seen["callback"].validate_first is False  # runs from before the key keep their behaviour
+    assert seen["callback"].round_settings.validate_first is False  # runs from before the key keep their behaviour
     assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 25
 
 

@@ -33,6 +33,7 @@ pytest.importorskip("rl_zoo3")
 ENV = "OneDSlide-v0"
 TRAINING = "sb3_cai.callbacks.CAIModelTrainingCallback"
 EXPLORATION = "sb3_cai.callbacks.ActiveExplorationCallback"
+DIAGNOSTICS = "sb3_cai.callbacks.CAIDiagnosticsCallback"
 BONUS = "sb3_cai.wrappers.CAIBonusWrapper"
 
 
@@ -109,7 +110,7 @@ def test_preset_module_matches_the_preset(preset: str) -> None:
 
 def test_module_details_of_some_presets() -> None:
     cai_all = importlib.import_module("sb3_cai.zoo.cai_all").hyperparams["FetchPush-v4"]
-    assert list(callbacks_of(cai_all)) == [TRAINING, EXPLORATION]
+    assert list(callbacks_of(cai_all)) == [TRAINING, DIAGNOSTICS, EXPLORATION]
     assert callbacks_of(cai_all)[EXPLORATION]["random_eps"] == 0.0
     assert BONUS in cai_all["env_wrapper"][0]
     her = importlib.import_module("sb3_cai.zoo.her").hyperparams["FetchPush-v4"]

@@ -11,9 +11,12 @@ from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.parametrizations import spectral_norm
 
+from sb3_cai.config import ACTIVATIONS as ACTIVATION_NAMES
+from sb3_cai.config import CAISettings, check_layer_sizes, check_setting, check_variance_range
+
 _LOG_2PI = math.log(2.0 * math.pi)
 
-ACTIVATIONS: dict[str, type[nn.Module]] = {
+_ACTIVATION_CLASSES: dict[str, type[nn.Module]] = {
     "tanh": nn.Tanh,
     "relu": nn.ReLU,
     "elu": nn.ELU,
@@ -21,6 +24,8 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "gelu": nn.GELU,
     "silu": nn.SiLU,
 }
+#: The activations a model can be built with by name (the names are the schema's, :data:`sb3_cai.config.ACTIVATIONS`).
+ACTIVATIONS: dict[str, type[nn.Module]] = {name: _ACTIVATION_CLASSES[name] for name in ACTIVATION_NAMES}
 
 
 def gaussian_nll(mean: th.Tensor, var: th.Tensor, target: th.Tensor) -> th.Tensor:
@@ -115,26 +120,23 @@ class CAIModel(nn.Module):
         obs_dim: int,
         action_dim: int,
         target_dim: int,
-        hidden_sizes: Sequence[int] = (256, 256, 256, 256),
-        activation: str | type[nn.Module] = "tanh",
-        input_norm: bool = True,
-        spectral_norm_hidden: bool = False,
+        hidden_sizes: Sequence[int] = CAISettings.hidden_sizes,
+        activation: str | type[nn.Module] = CAISettings.activation,
+        input_norm: bool = CAISettings.input_norm,
+        spectral_norm_hidden: bool = CAISettings.spectral_norm_hidden,
         spectral_norm_variance: bool = True,
-        min_var: float = 1e-8,
-        max_var: float = 200.0,
-        target_scale: float = 1.0,
+        min_var: float = CAISettings.min_var,
+        max_var: float = CAISettings.max_var,
+        target_scale: float = CAISettings.target_scale,
     ) -> None:
         super().__init__()
         for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim), ("target_dim", target_dim)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         hidden_sizes = tuple(int(h) for h in hidden_sizes)
-        if len(hidden_sizes) == 0 or min(hidden_sizes) < 1:
-            raise ValueError(f"hidden_sizes must be a non-empty sequence of positive integers, got {hidden_sizes!r}")
-        if not 0.0 < min_var < 1.0 < max_var:
-            raise ValueError(
-                f"Need 0 < min_var < 1 < max_var so that the initial variance 1 is reachable, got {min_var}, {max_var}"
-            )
+        check_layer_sizes("hidden_sizes", hidden_sizes)
+        check_variance_range(min_var, max_var)
+        check_setting(CAISettings, "target_scale", target_scale)
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.target_dim = target_dim

@@ -8,6 +8,7 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn.utils import parametrize
 
+from sb3_cai.config import CAISettings, check_setting
 from sb3_cai.influence.fast import BatchedForward, fill_chunks, kl_to_mixture_no_grad
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy
 from sb3_cai.influence.model import CAIModel
@@ -86,7 +87,7 @@ class CAIScorer:
         self,
         model: nn.Module,
         action_space: spaces.Space,
-        n_actions: int = 32,
+        n_actions: int = CAISettings.n_actions,
         seed: int | None = None,
         approx: KLApproximation = "var_prod",
         chunk_size: int | None = None,
@@ -103,8 +104,9 @@ class CAIScorer:
             raise ValueError(
                 f"action_space has {self.action_space.shape[0]} dimensions but model.action_dim is {self.action_dim}"
             )
-        if not isinstance(n_actions, (int, np.integer)) or n_actions < 2:
-            raise ValueError(f"n_actions (K) must be an integer >= 2: the mixture needs several actions, got {n_actions!r}")
+        if not isinstance(n_actions, (int, np.integer)):
+            raise ValueError(f"n_actions (K) must be an integer, got {n_actions!r}")
+        check_setting(CAISettings, "n_actions", n_actions)  # the mixture needs several actions
         self.n_actions = int(n_actions)
         if approx not in KL_APPROXIMATIONS:
             raise ValueError(f"approx must be one of {KL_APPROXIMATIONS}, got {approx!r}")
