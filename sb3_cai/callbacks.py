@@ -33,7 +33,7 @@ from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.random_state import generator_state, own_generator, set_generator_state
-from sb3_cai.replay_diagnostics import replay_diagnostics
+from sb3_cai.replay_diagnostics import MOVED_THRESHOLD, replay_diagnostics
 from sb3_cai.schedule import CAITrainingSchedule
 
 __all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIDiagnosticsCallback", "CAIModelTrainingCallback"]
@@ -418,7 +418,7 @@ class CAIDiagnosticsCallback(BaseCallback):
         label_key: str = "has_influence",
         label_window: int = 10_000,
         log_histograms: bool = True,
-        moved_threshold: float | None = 1e-3,
+        moved_threshold: float | None = MOVED_THRESHOLD,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)

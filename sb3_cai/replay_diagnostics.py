@@ -18,6 +18,9 @@ from stable_baselines3 import HerReplayBuffer
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.episodes import EpisodeTable, episode_cells, scan_episodes
 
+#: Distance the achieved goal must move in a step for the step to count as "moved" (the default of every diagnostic).
+MOVED_THRESHOLD = 1e-3
+
 
 class _FloatFields:
     """Mixin for the frozen dataclasses below whose fields are all numbers."""
@@ -75,7 +78,7 @@ def _check_her_buffer(buffer: object) -> None:
         raise TypeError(f"buffer must be a HerReplayBuffer or CAIHerReplayBuffer, got {type(buffer).__name__}")
 
 
-def moved_steps(buffer: HerReplayBuffer, threshold: float = 1e-3) -> np.ndarray:
+def moved_steps(buffer: HerReplayBuffer, threshold: float = MOVED_THRESHOLD) -> np.ndarray:
     """
     Per storage cell, whether the achieved goal moved by at least ``threshold`` from ``observations`` to
     ``next_observations``.
@@ -128,7 +131,9 @@ def _episode_sampling_mass(buffer: HerReplayBuffer, lengths: np.ndarray) -> tupl
     return uniform, uniform
 
 
-def replay_diagnostics(buffer: HerReplayBuffer, moved_threshold: float = 1e-3, with_scores: bool = True) -> ReplayDiagnostics:
+def replay_diagnostics(
+    buffer: HerReplayBuffer, moved_threshold: float = MOVED_THRESHOLD, with_scores: bool = True
+) -> ReplayDiagnostics:
     """
     Measure how the buffer's sampling distribution relates to the steps in which the achieved goal moved.
 

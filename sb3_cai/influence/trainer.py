@@ -261,7 +261,7 @@ class CAIModelTrainer:
         n_batches: int,
         batch_size: int | None = None,
         recent_fraction: float = 0.0,
-        recent_episodes: int = 100,
+        recent_episodes: int = CAISettings.recent_episodes,
     ) -> dict[str, float]:
         """
         Train on the valid transitions of an SB3 ``HerReplayBuffer`` (real transitions, no goal relabelling: the goal
