@@ -22,7 +22,7 @@ from helpers import TINY_RUN_OVERRIDES
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import envs  # noqa: F401  (registers OneDSlide-v0)
-from sb3_cai import training
+from sb3_cai import checkpoints, training
 from sb3_cai.config import RunError, parse_overrides
 from sb3_cai.presets import make_config
 from sb3_cai.random_state import (
@@ -113,7 +113,7 @@ def test_resumed_fetch_run_is_the_uninterrupted_run(tmp_path: Path) -> None:
 
 def test_checkpoint_of_an_older_version_resumes_with_a_note(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run_dir = training.train(_config("her", "OneDSlide-v0", 10), log_dir=tmp_path, verbose=0)
-    (run_dir / "checkpoint" / training.RANDOM_STATE_FILE).unlink()
+    (run_dir / "checkpoint" / checkpoints.RANDOM_STATE_FILE).unlink()
     training.resume(run_dir, episodes=20, progress_bar=False, verbose=1)
     assert "draws new random numbers" in capsys.readouterr().out
     assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 20
@@ -122,7 +122,7 @@ def test_checkpoint_of_an_older_version_resumes_with_a_note(tmp_path: Path, caps
 @pytest.mark.parametrize("content", ["{not json", "[1, 2]", '{"global": {}}'])
 def test_corrupt_random_state_is_an_error(tmp_path: Path, content: str) -> None:
     run_dir = training.train(_config("her", "OneDSlide-v0", 10), log_dir=tmp_path, verbose=0)
-    (run_dir / "checkpoint" / training.RANDOM_STATE_FILE).write_text(content)
+    (run_dir / "checkpoint" / checkpoints.RANDOM_STATE_FILE).write_text(content)
     with pytest.raises(RunError, match=r"random_state\.json"):
         training.resume(run_dir, episodes=20, progress_bar=False, verbose=0)
 
