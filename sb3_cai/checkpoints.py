@@ -58,6 +58,8 @@ class RunCheckpointCallback(BaseCallback):
         ``state.json`` records that under :data:`STOPPED_KEY` (``{"success_rate", "episode"}``); its env's random
         state is saved too.
     :param exploration: The run's active-exploration callback, whose generator's state is saved (``None``: none).
+    :param should_stop: Called at each rollout start: ``True`` when training is about to stop there (an interrupted
+        run, see :class:`sb3_cai.training.InterruptCallback`); the checkpoint is then written and is the run's last.
     """
 
     def __init__(
@@ -69,6 +71,7 @@ class RunCheckpointCallback(BaseCallback):
         episodes_done: int = 0,
         evaluation: EpisodeEvalCallback | None = None,
         exploration: BaseCallback | None = None,
+        should_stop: Callable[[], bool] | None = None,
     ) -> None:
         super().__init__(verbose=0)
         self.checkpoint_dir = Path(checkpoint_dir)
@@ -78,6 +81,7 @@ class RunCheckpointCallback(BaseCallback):
         self.episodes_done = episodes_done
         self.evaluation = evaluation
         self.exploration = exploration
+        self.should_stop = should_stop
         self._next = (episodes_done // every_episodes + 1) * every_episodes
         self._due = False
         self._final_written = False
@@ -94,6 +98,7 @@ class RunCheckpointCallback(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         stopping = self.evaluation is not None and self.evaluation.stop_pending
+        stopping = stopping or (self.should_stop is not None and self.should_stop())
         if self._due or stopping:
             self.save()
             # A stopped run takes one more step (not stored) before learn() returns: this checkpoint is its last.
