@@ -80,7 +80,8 @@ def call_score_fn(score_fn: ScoreFn, observations: np.ndarray, batch_size: int) 
         shape (n,) or (n, 1)
     :param observations: Raw observations, shape ``(N, *obs_shape)``
     :param batch_size: Observations per call
-    :return: float32 scores, shape (N,); raises ``ValueError`` naming the problem (wrong shape, NaN or inf)
+    :return: float32 scores, shape (N,); raises ``ValueError`` naming the problem (wrong shape, NaN or inf, or
+        a value beyond the float32 range, which would be stored as inf)
     """
     n = observations.shape[0]
     out = np.empty(n, dtype=np.float32)
@@ -104,7 +105,17 @@ def call_score_fn(score_fn: ScoreFn, observations: np.ndarray, batch_size: int) 
                 f"score_fn returned {int(bad.sum())} non-finite score(s) (NaN or inf) out of {expected}, "
                 f"first at batch position {int(np.flatnonzero(bad)[0])}: {values[bad][0]}"
             )
-        out[begin : begin + expected] = values
+        with np.errstate(over="ignore"):  # an overflow is reported below, with the value, instead of warned about
+            scores = values.astype(np.float32)
+        # Scores are stored as float32: a finite value that rounds to inf there would make sums, ranks and stats inf/NaN.
+        bad = ~np.isfinite(scores)
+        if bad.any():
+            raise ValueError(
+                f"score_fn returned {int(bad.sum())} score(s) out of {expected} beyond the float32 range the buffer "
+                f"stores scores in (about ±{float(np.finfo(np.float32).max):.2g}), "
+                f"first at batch position {int(np.flatnonzero(bad)[0])}: {values[bad][0]}"
+            )
+        out[begin : begin + expected] = scores
     return out
 
 

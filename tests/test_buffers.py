@@ -157,6 +157,12 @@ def test_bad_configuration_errors() -> None:
         (lambda obs: np.zeros(obs.shape[0] - 1), r"returned shape \(\d+,\)"),
         (lambda obs: np.where(obs[:, 1] == 2, np.nan, 1.0), "non-finite score"),
         (lambda obs: np.full(obs.shape[0], np.inf), "non-finite score"),
+        # Finite in float64, inf once stored as float32 (the scores would sum to inf and score_stats give NaN).
+        (lambda obs: np.full(obs.shape[0], 1e39), r"(\d+) score\(s\) out of \1 beyond the float32 range.*position 0: 1e\+39"),
+        (
+            lambda obs: np.where(obs[:, 1] == 2, -1e300, 1.0),
+            r"\d score\(s\) out of \d+ beyond the float32 range.*position 2: -1e\+300",
+        ),
     ],
 )
 def test_score_fn_bad_output(bad_fn: Callable, message: str) -> None:
@@ -169,6 +175,25 @@ def test_score_fn_bad_output(bad_fn: Callable, message: str) -> None:
     buffer.set_score_fn(bad_fn)
     with pytest.raises(ValueError, match=message):
         filler.step(5)
+
+
+def test_scores_at_the_float32_limit_are_stored_exactly() -> None:
+    """The largest float32 scores (and float64 values that round to them) are accepted and stored as the float32
+    cast of what score_fn returned, bit for bit; the stats stay finite."""
+    f32_max = float(np.finfo(np.float32).max)
+    rounds_to_max = f32_max * (1 + 2**-25)  # above float32's largest value, but nearer to it than to inf
+    edge = np.array([f32_max, -f32_max, rounds_to_max, -rounds_to_max, 1e-50, -0.0, 1.0 / 3.0, 2e-45, 1e38, -7.5])
+    buffer = make_buffer()
+    Filler(buffer, lambda k: 5).step(10)
+    assert buffer.rescore(lambda obs: edge[(5 * obs[:, 0] + obs[:, 1]).astype(np.int64)]) == 10
+    stored = buffer.transition_scores[:10, 0]
+    assert stored.tobytes() == edge.astype(np.float32).tobytes()
+    assert stored[2] == stored[0] == np.finfo(np.float32).max
+    stats = buffer.score_stats()
+    assert all(np.isfinite(value) for value in stats.values()), stats
+    np.testing.assert_array_equal(
+        buffer.episode_scores().scores, [stored[:5].astype(np.float64).sum(), stored[5:].astype(np.float64).sum()]
+    )
 
 
 def test_rescore_without_score_fn_and_require_scores() -> None:
