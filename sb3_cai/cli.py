@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from sb3_cai.config import DEFAULTS, Config, ConfigError, RunError, deep_update, load_yaml, parse_overrides
+from sb3_cai.config import DEFAULTS, Config, ConfigError, RunError, RunInterrupted, deep_update, load_yaml, parse_overrides
 from sb3_cai.presets import DEFAULT_RUN, PRESETS, make_config
 
 
@@ -114,6 +114,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_dir = training.train(config, log_dir=args.log_dir, run_name=args.run_name, verbose=args.verbose)
         print(f"run finished: {run_dir}")
         return 0
+    except RunInterrupted as stop:
+        print(f"sb3-cai: {stop}; resume with: sb3-cai train --resume {stop.run_dir}", file=sys.stderr)
+        return stop.exit_code
+    except KeyboardInterrupt:
+        print("sb3-cai: aborted (a second Ctrl-C): nothing written since the last checkpoint", file=sys.stderr)
+        return 130
     except (ConfigError, RunError) as error:
         # One line: the first names the problem (the errors of damaged files from torch or pickle run on for a page).
         lines = str(error).strip().splitlines() or [type(error).__name__]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import math
+import signal
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -266,7 +267,7 @@ class RunSettings:
 
     preset: str = "cai-prio"
     env: str = "OneDSlide-v0"
-    seed: int = 0
+    seed: int = setting(0, Rule(lambda v: 0 <= v < 2**32, "in [0, 2**32)"))  # numpy's seeds
     episodes: int = setting(20_000, _at_least(1))
     algo: str = setting("ddpg", _one_of("ddpg", "td3", "sac", "tqc"))
     n_envs: int = setting(1, _at_least(1))
@@ -307,6 +308,25 @@ class ConfigError(ValueError):
 
 class RunError(RuntimeError):
     """A run that cannot start or resume: an unwritable log dir, an existing run, a missing or corrupt checkpoint."""
+
+
+class RunInterrupted(Exception):  # not an error: the run stopped on request, with a checkpoint
+    """A run stopped by SIGINT or SIGTERM after writing a checkpoint.
+
+    :param signum: the signal
+    :param run_dir: the run directory (resume it with ``sb3-cai train --resume run_dir``)
+    :param episodes_done: episodes trained when it stopped (those of the checkpoint)
+    """
+
+    def __init__(self, signum: int, run_dir: Path, episodes_done: int) -> None:
+        self.signum, self.run_dir, self.episodes_done = signum, run_dir, episodes_done
+        name = signal.Signals(signum).name
+        super().__init__(f"{name}: stopped after episode {episodes_done} with a checkpoint")
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention for a process ended by a signal: 128 + its number (130 for SIGINT, 143 for SIGTERM)."""
+        return 128 + self.signum
 
 
 def deep_update(base: Config, updates: Mapping[str, Any], *, strict: bool = True, _prefix: str = "") -> Config:

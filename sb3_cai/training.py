@@ -16,6 +16,10 @@ from __future__ import annotations
 
 import importlib
 import json
+import shutil
+import signal
+import sys
+import threading
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -34,14 +38,29 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from sb3_cai.checkpoints import (
     CHECKPOINT_DIR,
+    CAI_MODEL_FILE,
+    MODEL_FILE,
+    REPLAY_BUFFER_FILE,
     STATE_FILE,
     STOPPED_KEY,
+    VEC_NORMALIZE_FILE,
     RunCheckpointCallback,
-    _load_random_state,
-    _load_vec_normalize,
+    load_vec_normalize,
+    open_checkpoint,
+    required_parts,
 )
 from sb3_cai.components import RunComponents, bonus_wrapper_kwargs, run_components
-from sb3_cai.config import DEFAULTS, Config, ConfigError, RunError, deep_update, load_yaml, save_yaml
+from sb3_cai.config import (
+    DEFAULTS,
+    Config,
+    ConfigError,
+    RunError,
+    RunInterrupted,
+    deep_update,
+    load_yaml,
+    save_yaml,
+    validate_config,
+)
 from sb3_cai.evaluation import EpisodeEvalCallback, drop_results_after
 from sb3_cai.presets import env_short_id
 from sb3_cai.random_state import (
@@ -56,6 +75,59 @@ from sb3_cai.random_state import (
 
 CONFIG_FILE = "config.yaml"
 RESULTS_FILE = "results.csv"
+
+#: The configuration a run was started with, kept beside the editable ``config.yaml`` (which a resume checks against it).
+STARTED_CONFIG_FILE = ".config_started.yaml"
+
+#: Keys of ``config.yaml`` that a resume may change: the budget, evaluation, checkpoints and display. Everything else
+#: is fixed by the checkpoint (the agent, the buffer, the CAI model and their settings were made with it).
+RESUMABLE_KEYS = ("episodes", "progress_bar", "eval", "checkpoint")
+
+
+class InterruptCallback(BaseCallback):
+    """Stops ``learn()`` at the next rollout start after SIGINT or SIGTERM, once the episode under way is stored and
+    trained on, so that the checkpoint written there (:class:`~sb3_cai.checkpoints.RunCheckpointCallback`'s
+    ``should_stop``) is exact; a second SIGINT aborts at once (Python's default ``KeyboardInterrupt``).
+
+    :meth:`install` sets the handlers (main thread only), :meth:`uninstall` restores the previous ones.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(verbose=0)
+        #: The signal received (``None``: none yet).
+        self.signum: int | None = None
+        #: Set at the first rollout start after a signal: training stops at the step after it.
+        self.stopping = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is None:
+            self.signum = signum
+            print(
+                f"\nsb3-cai: {signal.Signals(signum).name} received: finishing the episode and writing a checkpoint "
+                "(Ctrl-C again aborts without one)",
+                file=sys.stderr,
+            )
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def install(self) -> None:
+        """Handle SIGINT and SIGTERM (where this is the main thread; elsewhere nothing changes)."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous[signum] = signal.signal(signum, self._handle)
+
+    def uninstall(self) -> None:
+        """Put the previous handlers back."""
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+    def _on_rollout_start(self) -> None:
+        self.stopping = self.signum is not None
+
+    def _on_step(self) -> bool:
+        return not self.stopping
 
 
 def algorithm_class(name: str) -> type[OffPolicyAlgorithm]:
@@ -229,6 +301,48 @@ def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallba
     return training_callback, diagnostics, exploration_callback
 
 
+def check_startable(config: Config) -> None:
+    """Everything about a configuration that can only be checked against the env, torch or SB3 (the schema checks the
+    rest): a registered goal-conditioned env with a time limit and a Box action space, a torch device, a replay buffer
+    that holds an episode. Raises :class:`ConfigError` with one line naming the problem; called before a run
+    directory is made, so that a bad start leaves nothing behind.
+
+    :param config: The run configuration.
+    """
+    horizon = episode_length(config["env"])
+    env = gym.make(ensure_env_registered(config["env"]))
+    try:
+        obs_space, action_space = env.observation_space, env.action_space
+        keys = {"observation", "achieved_goal", "desired_goal"}
+        if not isinstance(obs_space, gym.spaces.Dict) or not keys <= set(obs_space.spaces):
+            raise ConfigError(
+                f"Environment {config['env']!r} is not goal-conditioned: HER needs a Dict observation with "
+                f"'observation', 'achieved_goal' and 'desired_goal', got {type(obs_space).__name__}"
+            )
+        if not isinstance(action_space, gym.spaces.Box):
+            raise ConfigError(
+                f"Environment {config['env']!r} has a {type(action_space).__name__} action space; "
+                "DDPG, TD3, SAC and TQC need a continuous (Box) one"
+            )
+        if not callable(getattr(env.unwrapped, "compute_reward", None)):
+            raise ConfigError(f"Environment {config['env']!r} has no compute_reward(achieved_goal, desired_goal, info)")
+    finally:
+        env.close()
+    device = config["agent"]["device"]
+    if device != "auto":
+        try:
+            th.device(device)
+        except RuntimeError:
+            raise ConfigError(
+                f"Configuration value agent.device={device!r} is not a torch device (auto, cpu, cuda, ...)"
+            ) from None
+    if config["agent"]["buffer_size"] < config["n_envs"] * horizon:
+        raise ConfigError(
+            f"Configuration value agent.buffer_size={config['agent']['buffer_size']} holds less than one episode of each "
+            f"env ({config['n_envs']} x {horizon} steps)"
+        )
+
+
 def _prepare_run_dir(log_dir: str | Path, run_name: str) -> Path:
     run_dir = Path(log_dir) / run_name
     try:
@@ -256,20 +370,94 @@ def default_run_name(config: Config) -> str:
 def train(config: Config, log_dir: str | Path = "runs", run_name: str | None = None, verbose: int = 1) -> Path:
     """Train a run from scratch.
 
+    A start that fails before the run's first checkpoint (a bad configuration, an error while building the agent or
+    while training) removes what it wrote, so that the same command can be run again.
+
     :param config: The effective configuration (see :func:`sb3_cai.presets.make_config`).
     :param log_dir: Parent folder of run directories.
     :param run_name: Run directory name (default :func:`default_run_name`).
     :param verbose: Print evaluation results.
     :return: The run directory.
     """
-    episode_length(config["env"])  # an unknown env (or one without a time limit) fails before the run dir exists
-    run_dir = _prepare_run_dir(log_dir, run_name or default_run_name(config))
-    save_yaml(config, run_dir / CONFIG_FILE)
-    th.set_num_threads(config["torch_threads"])
-    env = make_vec_env(config)
-    agent = build_agent(config, env, tensorboard_log=str(run_dir / "tb"))
-    _learn(config, run_dir, agent, build_cai_callbacks(config), episodes_done=0, verbose=verbose)
+    check_startable(config)
+    run_name = run_name or default_run_name(config)
+    existed = (Path(log_dir) / run_name).exists()
+    run_dir = _prepare_run_dir(log_dir, run_name)
+    try:
+        save_yaml(config, run_dir / CONFIG_FILE)
+        save_yaml(config, run_dir / STARTED_CONFIG_FILE)
+        th.set_num_threads(config["torch_threads"])
+        env = make_vec_env(config)
+        agent = build_agent(config, env, tensorboard_log=str(run_dir / "tb"))
+        _learn(config, run_dir, agent, build_cai_callbacks(config), episodes_done=0, verbose=verbose)
+    except BaseException:
+        if not (run_dir / CHECKPOINT_DIR).exists():
+            _remove_failed_start(run_dir, existed)
+        raise
     return run_dir
+
+
+def _remove_failed_start(run_dir: Path, existed: bool) -> None:
+    """Remove what a failed start wrote (all of a run directory it made; else only its config and results)."""
+    if not existed:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        return
+    for name in (CONFIG_FILE, STARTED_CONFIG_FILE, RESULTS_FILE, "results.json"):
+        (run_dir / name).unlink(missing_ok=True)
+
+
+def resume_config(run_dir: Path, episodes: int | None = None, progress_bar: bool | None = None) -> Config:
+    """The configuration a resume continues with: ``config.yaml`` as the user may have edited it, checked with the same
+    schema and rules as a fresh start (an unknown key, a value of the wrong type or out of range is a
+    :class:`ConfigError` naming it), and against the configuration the run was started with: only the keys of
+    :data:`RESUMABLE_KEYS` may differ (the budget, evaluation, checkpoints, display); a change to anything else is
+    refused, because the checkpoint's agent, buffer and CAI model were made with the saved values.
+
+    :param run_dir: The run directory.
+    :param episodes: New total budget in episodes (``--episodes``; default: the file's).
+    :param progress_bar: Show SB3's progress bar (default: the file's).
+    """
+    path = run_dir / CONFIG_FILE
+    try:
+        # Keys added to sb3-cai after the run was saved take their defaults; the saved values are kept as they are.
+        config = deep_update(DEFAULTS, load_yaml(path), strict=True)
+        if episodes is not None:
+            config["episodes"] = episodes
+        if progress_bar is not None:
+            config["progress_bar"] = progress_bar
+        validate_config(config)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+    started = _started_config(run_dir)
+    if started is not None:
+        changed = [key for key in _leaf_keys(config) if key.split(".")[0] not in RESUMABLE_KEYS]
+        changed = [key for key in changed if _leaf(config, key) != _leaf(started, key)]
+        if changed:
+            key = changed[0]
+            raise ConfigError(
+                f"{path}: {key} changed from {_leaf(started, key)!r} to {_leaf(config, key)!r}, but the checkpoint was "
+                f"made with the former; a resume may change only {', '.join(RESUMABLE_KEYS)} (start a new run instead)"
+            )
+    return config
+
+
+def _started_config(run_dir: Path) -> Config | None:
+    """The configuration the run was started with (``None`` for runs saved before sb3-cai kept it)."""
+    path = run_dir / STARTED_CONFIG_FILE
+    return deep_update(DEFAULTS, load_yaml(path), strict=False) if path.is_file() else None
+
+
+def _leaf_keys(config: Config, prefix: str = "") -> list[str]:
+    keys: list[str] = []
+    for key, value in config.items():
+        keys += _leaf_keys(value, f"{prefix}{key}.") if isinstance(value, dict) else [f"{prefix}{key}"]
+    return keys
+
+
+def _leaf(config: Config, dotted: str) -> Any:
+    for key in dotted.split("."):
+        config = config[key]
+    return config
 
 
 def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool = True, verbose: int = 1) -> Path:
@@ -287,19 +475,9 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
     checkpoint = run_dir / CHECKPOINT_DIR
     if not (run_dir / CONFIG_FILE).is_file():
         raise RunError(f"{str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
-    # Keys added to sb3-cai after the run was saved take their defaults (the saved values are kept as they are).
-    config = deep_update(DEFAULTS, load_yaml(run_dir / CONFIG_FILE), strict=False)
-    if episodes is not None:
-        config["episodes"] = episodes
-    config["progress_bar"] = progress_bar
-    for name in ("model.zip", STATE_FILE):
-        if not (checkpoint / name).is_file():
-            raise RunError(f"Run {str(run_dir)!r} has no checkpoint to resume from ({checkpoint / name} is missing)")
-    try:
-        state = json.loads((checkpoint / STATE_FILE).read_text())
-        episodes_done = int(state["episodes_done"])
-    except (ValueError, KeyError, TypeError) as error:
-        raise RunError(f"Corrupt checkpoint state {str(checkpoint / STATE_FILE)!r}: {error}") from error
+    config = resume_config(run_dir, episodes=episodes, progress_bar=progress_bar)
+    opened = open_checkpoint(checkpoint, required_parts(config))  # verified: complete, of one save, what the run needs
+    state, episodes_done = opened.state, opened.episode
     stop = config["eval"]["stop_at_success"]
     if STOPPED_KEY in state and stop is not None and stop <= state[STOPPED_KEY]["success_rate"]:
         raise RunError(
@@ -314,34 +492,32 @@ def resume(run_dir: str | Path, episodes: int | None = None, progress_bar: bool 
     th.set_num_threads(config["torch_threads"])
     env = make_vec_env(config)
     if isinstance(env, VecNormalize):
-        env = _load_vec_normalize(checkpoint / "vecnormalize.pkl", env.venv)
+        env = load_vec_normalize(opened.path(VEC_NORMALIZE_FILE), env.venv)
     try:
         # force_reset=False keeps the saved first observation of the next episode; _continue_episode_start decides.
         agent = agent_class(config).load(
-            checkpoint / "model.zip",
+            opened.path(MODEL_FILE),
             env=env,
             tensorboard_log=str(run_dir / "tb"),
             device=config["agent"]["device"],
             force_reset=False,
         )
     except Exception as error:  # SB3 raises many types for a damaged zip
-        raise RunError(f"Corrupt checkpoint {str(checkpoint / 'model.zip')!r}: {error}") from error
-    random_state = _load_random_state(checkpoint, verbose)
+        raise RunError(f"Corrupt checkpoint {str(opened.path(MODEL_FILE))!r}: {error}") from error
+    random_state = opened.random_state
     _continue_episode_start(agent, env, random_state)
-    if (checkpoint / "replay_buffer.pkl").is_file():
+    if opened.has(REPLAY_BUFFER_FILE):
         try:
-            agent.load_replay_buffer(checkpoint / "replay_buffer.pkl")
+            agent.load_replay_buffer(opened.path(REPLAY_BUFFER_FILE))
         except Exception as error:
-            raise RunError(f"Corrupt replay buffer {str(checkpoint / 'replay_buffer.pkl')!r}: {error}") from error
+            raise RunError(f"Corrupt replay buffer {str(opened.path(REPLAY_BUFFER_FILE))!r}: {error}") from error
     cai_callbacks = build_cai_callbacks(config)
     training_callback = cai_callbacks[0]
-    if training_callback is not None:
-        if not (checkpoint / "cai_model.pt").is_file():
-            raise RunError(f"Run {str(run_dir)!r} uses CAI but its checkpoint has no cai_model.pt")
+    if training_callback is not None:  # required_parts(config) made sure the checkpoint has its state
         try:
-            training_callback.load(checkpoint / "cai_model.pt")  # type: ignore[attr-defined]
+            training_callback.load(opened.path(CAI_MODEL_FILE))  # type: ignore[attr-defined]
         except Exception as error:
-            raise RunError(f"Corrupt CAI model checkpoint {str(checkpoint / 'cai_model.pt')!r}: {error}") from error
+            raise RunError(f"Corrupt CAI model checkpoint {str(opened.path(CAI_MODEL_FILE))!r}: {error}") from error
     _learn(config, run_dir, agent, cai_callbacks, episodes_done=episodes_done, verbose=verbose, random_state=random_state)
     return run_dir
 
@@ -401,6 +577,7 @@ def _learn(
         stop_consecutive=config["eval"]["stop_consecutive"],
         verbose=verbose,
     )
+    interrupt = InterruptCallback()
     checkpoint = RunCheckpointCallback(
         run_dir / CHECKPOINT_DIR,
         every_episodes=config["checkpoint"]["every_episodes"],
@@ -409,16 +586,19 @@ def _learn(
         episodes_done=episodes_done,
         evaluation=evaluation,
         exploration=exploration_callback,
+        should_stop=lambda: interrupt.stopping,
     )
-    # The diagnostics right after the training callback: they read the round it has just run.
+    # The diagnostics right after the training callback: they read the round it has just run. The interrupt before
+    # the checkpoint: at a rollout start it decides, then the checkpoint writes the run's last checkpoint.
     callbacks = [cb for cb in (training_callback, diagnostics, exploration_callback) if cb is not None]
-    callbacks += [evaluation, checkpoint]
+    callbacks += [evaluation, interrupt, checkpoint]
     if random_state is not None:  # last: loading the agent reseeded the global generators from the run's seed
         restore_global_random_state(random_state["global"])
         set_generator_state(agent.action_space.np_random, random_state["action_space"])
         exploration_rng = own_generator(exploration_callback)
         if random_state.get("exploration") is not None and exploration_rng is not None:
             set_generator_state(exploration_rng, random_state["exploration"])
+    interrupt.install()
     try:
         agent.learn(
             total_timesteps=remaining * horizon,
@@ -430,5 +610,8 @@ def _learn(
         # SB3 writes recorded values at its next dump; the last CAI round and checkpoint would otherwise be lost.
         agent.logger.dump(agent.num_timesteps)
     finally:
+        interrupt.uninstall()
         eval_env.close()
         agent.get_env().close()  # type: ignore[union-attr]
+    if interrupt.stopping and interrupt.signum is not None:  # a signal during the last episode changes nothing
+        raise RunInterrupted(interrupt.signum, run_dir, checkpoint.episodes_done)
