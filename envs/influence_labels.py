@@ -30,6 +30,7 @@ __all__ = [
     "REMAINING_TRAVEL",
     "EnvSnapshot",
     "InfluenceLabelWrapper",
+    "check_labelable_env",
     "counterfactual_object_positions",
     "default_probe_actions",
     "gripper_object_contact",
@@ -154,6 +155,32 @@ def _object_qpos_adr(model: mujoco.MjModel) -> int:
     if joint_id < 0:
         raise ValueError(f"the model has no joint {OBJECT_JOINT!r}: influence labels need an env with an object")
     return int(model.jnt_qposadr[joint_id])
+
+
+#: What the wrapper uses of ``env.unwrapped`` besides ``model`` and ``data``: the step pieces of gymnasium-robotics'
+#: ``MujocoRobotEnv`` (run one at a time by the probes) and the goal (saved by :func:`snapshot`).
+ROBOT_ENV_ATTRIBUTES = ("n_substeps", "_set_action", "_mujoco_step", "_step_callback", "goal")
+#: The envs the wrapper is made for (named in its errors).
+SUPPORTED_ENVS = "FetchPickAndPlace-v4, FetchPush-v4, cai_envs:FetchRotTable-v0"
+
+
+def check_labelable_env(env: gym.Env) -> None:
+    """Raise ``TypeError`` in one line, naming what is missing, unless ``env`` is a gymnasium-robotics MuJoCo robot env
+    with Fetch's 4-d action space (the object joint is checked when its address is looked up).
+
+    :param env: the env to label, wrapped or not.
+    """
+    u: Any = env.unwrapped
+    needs = f"InfluenceLabelWrapper needs a MuJoCo robot env of gymnasium-robotics with an object ({SUPPORTED_ENVS})"
+    name = type(u).__name__
+    if not isinstance(getattr(u, "model", None), mujoco.MjModel) or not isinstance(getattr(u, "data", None), mujoco.MjData):
+        raise TypeError(f"{needs}: {name} has no MuJoCo model and data (env.unwrapped.model, env.unwrapped.data)")
+    missing = [attr for attr in ROBOT_ENV_ATTRIBUTES if not hasattr(u, attr)]
+    if missing:
+        raise TypeError(f"{needs}: {name} lacks {', '.join(missing)} of gymnasium_robotics' MujocoRobotEnv")
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box) or space.shape != (4,):
+        raise TypeError(f"{needs}: the action space of {name} is {space}, not Fetch's Box of shape (4,) (dx, dy, dz, gripper)")
 
 
 def _simulate_step(u: Any, action: np.ndarray) -> None:
@@ -292,7 +319,8 @@ class InfluenceLabelWrapper(gym.Wrapper):
     in any of the real step's substeps. The wrapper runs the substeps one ``mj_step`` at a time (bit-identical to
     ``mj_step(..., nstep=n)``) to see the contacts of each.
 
-    Works on FetchPickAndPlace-v4, FetchPush-v4 and FetchRotTable, also inside ``gym.make``'s wrappers.
+    Works on FetchPickAndPlace-v4, FetchPush-v4 and FetchRotTable, also inside ``gym.make``'s wrappers; any other env
+    is refused at construction with a one-line error naming what it lacks (:func:`check_labelable_env`).
 
     :param env: the env to label.
     :param tolerance: metres; the default :data:`DEFAULT_TOLERANCE` is far above the measured numerical noise.
@@ -314,6 +342,7 @@ class InfluenceLabelWrapper(gym.Wrapper):
         early_exit: bool = True,
         probe_cutoff: bool = True,
     ) -> None:
+        check_labelable_env(env)
         super().__init__(env)
         u: Any = env.unwrapped
         self.tolerance = float(tolerance)

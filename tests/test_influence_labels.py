@@ -5,6 +5,7 @@ from collections.abc import Iterator
 
 import gymnasium as gym
 import gymnasium_robotics
+import mujoco
 import numpy as np
 import pytest
 from cai_envs.influence_labels import (
@@ -215,6 +216,106 @@ def test_probe_set_and_validation() -> None:
         InfluenceLabelWrapper(gym.make("FetchPush-v4"), probe_actions=np.zeros((1, 4)))
     with pytest.raises(ValueError):
         InfluenceLabelWrapper(gym.make("FetchReach-v4"))
+
+
+def test_non_mujoco_env_is_refused_in_one_line() -> None:
+    for env_id, lacking in [
+        ("Pendulum-v1", "PendulumEnv has no MuJoCo model and data"),
+        ("HalfCheetah-v5", "HalfCheetahEnv lacks n_substeps, _set_action, _mujoco_step, _step_callback, goal"),
+    ]:
+        with pytest.raises(TypeError, match="needs a MuJoCo robot env of gymnasium-robotics with an object") as error:
+            InfluenceLabelWrapper(gym.make(env_id))
+        assert lacking in str(error.value) and "\n" not in str(error.value)
+
+
+# ---------------------------------------------------------------------------------------------- the tolerance
+# A FetchPush block pushed along +x by two probes that differ by eps in their x command ends ~0.032 * eps m apart (the
+# push is linear in eps), so eps puts the probes' spread anywhere near the tolerance.
+
+
+def _block_ahead(gap: float) -> gym.Env:
+    """FetchPush with the gripper lowered to the block's height and at rest, and the block (at rest, not touching)
+    put ``gap`` m ahead of the grip site along +x."""
+    env = gym.make("FetchPush-v4")
+    obs, _ = env.reset(seed=0)
+    for _ in range(10):
+        grip = obs["observation"][:3]
+        down = np.array([grip[0], grip[1], obs["achieved_goal"][2]])
+        obs, *_ = env.step(np.append(np.clip((down - grip) * 10, -1, 1), 0.0))
+    for _ in range(5):
+        obs, *_ = env.step(np.zeros(4))
+    u = env.unwrapped
+    joint = mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_JOINT, "object0:joint")
+    qpos, dof = u.model.jnt_qposadr[joint], u.model.jnt_dofadr[joint]
+    u.data.qpos[qpos : qpos + 2] = obs["observation"][:2] + np.array([gap, 0.0])
+    u.data.qvel[dof : dof + 6] = 0.0
+    mujoco.mj_forward(u.model, u.data)
+    return env
+
+
+def _push_pair(eps: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, 0.0, 0.0], [1.0 - eps, 0.0, 0.0, 0.0]])
+
+
+def _pair_with_spread(env: gym.Env, target: float) -> tuple[np.ndarray, float]:
+    """Two push probes whose next object positions are ``target`` m apart (to about 0.1 %), and their spread."""
+    eps = 1e-3
+    for _ in range(3):  # secant steps on the (nearly linear) spread(eps)
+        spread = probe_spread(counterfactual_object_positions(env, _push_pair(eps)))
+        eps *= target / spread
+    spread = probe_spread(counterfactual_object_positions(env, _push_pair(eps)))
+    return _push_pair(eps), spread
+
+
+@pytest.mark.parametrize("target, expected", [(1.2e-4, True), (0.8e-4, False)])
+def test_default_tolerance_is_a_tenth_of_a_millimetre(target: float, expected: bool) -> None:
+    """Pushes that move the block 1.2e-4 m and 0.8e-4 m apart are labelled positive and negative by default: the
+    default tolerance lies between them (a tolerance 10 times larger or smaller gets one of them wrong)."""
+    env = _block_ahead(gap=0.04)
+    probes, spread = _pair_with_spread(env, target)
+    assert spread == pytest.approx(target, rel=0.01)
+    labelled = InfluenceLabelWrapper(env, probe_actions=probes)
+    assert labelled.label() is expected
+    _, *_, info = labelled.step(np.zeros(4))
+    assert info["has_influence"] is expected and info["is_contact"] is False  # the zero action itself does not touch
+
+
+def test_label_flips_exactly_at_the_tolerance() -> None:
+    """Positive iff the probes' spread is strictly above the tolerance: the spread itself is negative, the next
+    float below it positive."""
+    env = _block_ahead(gap=0.04)
+    probes, spread = _pair_with_spread(env, 1e-4)
+    for early_exit in (True, False):
+        at = InfluenceLabelWrapper(env, tolerance=spread, probe_actions=probes, early_exit=early_exit)
+        assert at.label() is False
+        assert at.last_probe_positions is not None and probe_spread(at.last_probe_positions) == spread
+        below = InfluenceLabelWrapper(env, tolerance=float(np.nextafter(spread, 0.0)), probe_actions=probes)
+        assert below.label() is True
+    positions = counterfactual_object_positions(env, probes)
+    assert not has_influence(positions, spread) and has_influence(positions, float(np.nextafter(spread, 0.0)))
+
+
+def test_gentlest_touch_of_a_default_probe_is_above_the_tolerance() -> None:
+    """Moving the block away until no default probe reaches it: the last gap at which one does still moves the block
+    by 1e-4 to 1e-3 m, so the default tolerance labels every touch positive (a tolerance 10 times larger would not)."""
+    touch, free = 0.04, 0.1
+    spread_at: dict[float, float] = {}
+
+    def spread(gap: float) -> float:
+        if gap not in spread_at:
+            spread_at[gap] = probe_spread(counterfactual_object_positions(_block_ahead(gap), default_probe_actions()))
+        return spread_at[gap]
+
+    assert spread(touch) > 0.0 and spread(free) == 0.0
+    while free - touch > 1e-6:
+        middle = 0.5 * (touch + free)
+        if spread(middle) > 0.0:
+            touch = middle
+        else:
+            free = middle
+    assert 1e-4 < spread(touch) < 1e-3
+    assert InfluenceLabelWrapper(_block_ahead(touch)).label() is True
+    assert InfluenceLabelWrapper(_block_ahead(free)).label() is False
 
 
 def test_blocked_gripper_probes_are_deduplicated_exactly() -> None:
