@@ -222,6 +222,7 @@ def test_non_mujoco_env_is_refused_in_one_line() -> None:
     for env_id, lacking in [
         ("Pendulum-v1", "PendulumEnv has no MuJoCo model and data"),
         ("HalfCheetah-v5", "HalfCheetahEnv lacks n_substeps, _set_action, _mujoco_step, _step_callback, goal"),
+        ("HandManipulateBlock-v1", "the action space of MujocoHandBlockEnv is Box(-1.0, 1.0, (20,), float32), not Fetch's"),
     ]:
         with pytest.raises(TypeError, match="needs a MuJoCo robot env of gymnasium-robotics with an object") as error:
             InfluenceLabelWrapper(gym.make(env_id))
