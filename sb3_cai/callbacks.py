@@ -18,6 +18,7 @@ import json
 import os
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -159,6 +160,20 @@ class CAIModelTrainingCallback(BaseCallback):
         self._episodes_at_last_check = 0
         self._pending_optimizer_state: dict[str, Any] | None = None
         self._pending_rng_states: dict[str, Any] = {}
+        #: State of companions saved with this callback (name -> a function giving it), see :meth:`register_state`.
+        self._state_providers: dict[str, Callable[[], dict[str, Any]]] = {}
+        #: What :meth:`load` read for the companions (each takes its own entry).
+        self.loaded_companion_state: dict[str, dict[str, Any]] = {}
+
+    def register_state(self, name: str, provide: Callable[[], dict[str, Any]]) -> None:
+        """Save a companion's state in this callback's file (:class:`CAIDiagnosticsCallback`'s window of labelled
+        states), so that a checkpoint holds it; after :meth:`load` the companion finds it in
+        :attr:`loaded_companion_state`.
+
+        :param name: the companion's key
+        :param provide: returns the state (tensors and plain data, for ``weights_only`` loading)
+        """
+        self._state_providers[name] = provide
 
     # ------------------------------------------------------------------ setup
 
@@ -351,6 +366,7 @@ class CAIModelTrainingCallback(BaseCallback):
             },
             # JSON: the bit-generator states hold 128-bit integers, which weights_only loading does not accept.
             "rng_states": json.dumps({name: generator_state(rng) for name, rng in self._generators().items()}),
+            "companions": {name: provide() for name, provide in self._state_providers.items()},
         }
         th.save(state, path)
 
@@ -374,6 +390,7 @@ class CAIModelTrainingCallback(BaseCallback):
         self.cai_model, self.scorer, self.trainer = model, None, None
         self._pending_optimizer_state = state["optimizer_state"]
         self._pending_rng_states = json.loads(state["rng_states"])
+        self.loaded_companion_state = dict(state.get("companions", {}))
         if load_schedule:
             self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
         counters = state["counters"]
@@ -424,7 +441,9 @@ class CAIDiagnosticsCallback(BaseCallback):
         super().__init__(verbose=verbose)
         if moved_threshold is not None and not (np.isfinite(moved_threshold) and moved_threshold > 0):
             raise ValueError(f"moved_threshold must be a finite distance > 0 or None, got {moved_threshold!r}")
-        self.training = training
+        self.training: CAIModelTrainingCallback | None = None
+        if training is not None:
+            self._attach(training)
         self.label_key = label_key
         self.log_histograms = log_histograms
         self.moved_threshold = moved_threshold
@@ -434,8 +453,25 @@ class CAIDiagnosticsCallback(BaseCallback):
         self._labelled_obs: deque[np.ndarray] = deque(maxlen=label_window)
         self._labels: deque[bool] = deque(maxlen=label_window)
 
+    def _attach(self, training: CAIModelTrainingCallback) -> None:
+        self.training = training
+        training.register_state("diagnostics", self._window_state)
+
+    def _window_state(self) -> dict[str, Any]:
+        """The window of labelled states (saved with the training callback, so that a resumed run scores the same)."""
+        return {
+            "labelled_obs": th.from_numpy(np.stack(self._labelled_obs)) if self._labelled_obs else th.empty(0),
+            "labels": th.tensor(list(self._labels), dtype=th.bool),
+        }
+
     def _on_training_start(self) -> None:
         self._rounds_seen = self.training.n_rounds if self.training is not None else 0
+        saved = self.training.loaded_companion_state.pop("diagnostics", None) if self.training is not None else None
+        if saved is not None and len(saved["labels"]) > 0:
+            self._labelled_obs.clear()
+            self._labels.clear()
+            self._labelled_obs.extend(saved["labelled_obs"].numpy())
+            self._labels.extend(bool(label) for label in saved["labels"].tolist())
 
     def _find_training(self) -> CAIModelTrainingCallback:
         """The model-training callback in the same callback list (SB3 passes the list in the rollout's locals)."""
@@ -449,7 +485,8 @@ class CAIDiagnosticsCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.training is None:
-            self.training = self._find_training()
+            self._attach(self._find_training())
+            assert self.training is not None
             self._rounds_seen = self.training.n_rounds
         infos = self.locals.get("infos")
         if infos and any(self.label_key in info for info in infos):

@@ -552,6 +552,23 @@ def test_online_roc_auc(sign: float, roc_auc: float, n_envs: int) -> None:
         assert metrics["average_precision"] == pytest.approx(1.0)
 
 
+def test_the_labelled_window_is_saved_with_the_training_callback(tmp_path: Path) -> None:
+    """A resumed run's diagnostics score the same window of labelled states as the uninterrupted run's."""
+    model_net = CAIModel(N_BITS, N_BITS, N_BITS, hidden_sizes=(16,))
+    scorer = LabelOracleScorer(model_net, gym.spaces.Box(-1, 1, (N_BITS,), np.float32), n_actions=4)
+    training = CAIModelTrainingCallback(scorer=scorer, schedule=tiny_schedule(), seed=0)
+    diagnostics = CAIDiagnosticsCallback(training)
+    make_ddpg(make_vec_env(wrapper=BitZeroLabel)).learn(6 * MAX_STEPS, callback=[training, diagnostics])
+    assert len(diagnostics._labels) == 6 * MAX_STEPS
+    training.save(tmp_path / "cai_model.pt")
+
+    resumed = CAIModelTrainingCallback().load(tmp_path / "cai_model.pt")
+    resumed_diagnostics = CAIDiagnosticsCallback(resumed)
+    resumed_diagnostics._on_training_start()
+    assert list(resumed_diagnostics._labels) == list(diagnostics._labels)
+    np.testing.assert_array_equal(np.stack(resumed_diagnostics._labelled_obs), np.stack(diagnostics._labelled_obs))
+
+
 def test_roc_auc_skipped_without_labels() -> None:
     training = fixed_scorer_callback()
     diagnostics = CAIDiagnosticsCallback(training)
