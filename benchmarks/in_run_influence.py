@@ -44,9 +44,10 @@ import numpy as np
 import torch as th
 
 from sb3_cai import CAIModel, CAIScorer
+from sb3_cai.checkpoints import STATE_FILE
 from sb3_cai.config import load_yaml
 from sb3_cai.priorities import episode_priorities
-from sb3_cai.training import CONFIG_FILE, STATE_FILE, agent_class, ensure_env_registered, make_vec_env
+from sb3_cai.training import CONFIG_FILE, agent_class, ensure_env_registered, make_vec_env
 
 #: Object displacement per step (achieved-goal units) above which the object counts as moved.
 MOVED_THRESHOLD = 1e-3

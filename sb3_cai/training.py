@@ -15,7 +15,6 @@ A run directory holds::
 from __future__ import annotations
 
 import importlib
-import json
 import shutil
 import signal
 import sys
@@ -37,11 +36,10 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 from sb3_cai.checkpoints import (
-    CHECKPOINT_DIR,
     CAI_MODEL_FILE,
+    CHECKPOINT_DIR,
     MODEL_FILE,
     REPLAY_BUFFER_FILE,
-    STATE_FILE,
     STOPPED_KEY,
     VEC_NORMALIZE_FILE,
     RunCheckpointCallback,

@@ -1,6 +1,8 @@
 """Pieces shared by several test modules (importable because pytest puts this folder on ``sys.path``)."""
 
+import hashlib
 import importlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -72,3 +74,22 @@ class FloatBits(gym.ObservationWrapper):
 
     def observation(self, observation: dict) -> dict:
         return {key: np.asarray(value, dtype=np.float32) for key, value in observation.items()}
+
+
+def rewrite_part(checkpoint: Path, name: str, content: bytes | None) -> None:
+    """Replace a part of a checkpoint and its entry in ``manifest.json`` (size, SHA-256), as if the checkpoint had been
+    written so: the set is consistent and only what the part holds is wrong; ``None`` removes the part and its entry.
+
+    :param checkpoint: The checkpoint folder.
+    :param name: The part's file name.
+    :param content: The new content.
+    """
+    manifest_path = checkpoint / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    if content is None:
+        (checkpoint / name).unlink()
+        del manifest["parts"][name]
+    else:
+        (checkpoint / name).write_bytes(content)
+        manifest["parts"][name] = {"bytes": len(content), "sha256": hashlib.sha256(content).hexdigest()}
+    manifest_path.write_text(json.dumps(manifest))

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import TINY_RUN_OVERRIDES
+from helpers import TINY_RUN_OVERRIDES, rewrite_part
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import envs  # noqa: F401  (registers OneDSlide-v0)
@@ -111,19 +111,24 @@ def test_resumed_fetch_run_is_the_uninterrupted_run(tmp_path: Path) -> None:
     _assert_same_run(straight, resumed, cai=True)
 
 
-def test_checkpoint_of_an_older_version_resumes_with_a_note(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_checkpoint_without_its_random_state_is_an_error(tmp_path: Path) -> None:
+    """Without ``random_state.json`` a resumed run would draw new random numbers: refused, not resumed inexactly."""
     run_dir = training.train(_config("her", "OneDSlide-v0", 10), log_dir=tmp_path, verbose=0)
     (run_dir / "checkpoint" / checkpoints.RANDOM_STATE_FILE).unlink()
-    training.resume(run_dir, episodes=20, progress_bar=False, verbose=1)
-    assert "draws new random numbers" in capsys.readouterr().out
-    assert json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] == 20
+    with pytest.raises(RunError, match=r"random_state\.json' is missing"):
+        training.resume(run_dir, episodes=20, progress_bar=False, verbose=0)
 
 
 @pytest.mark.parametrize("content", ["{not json", "[1, 2]", '{"global": {}}'])
 def test_corrupt_random_state_is_an_error(tmp_path: Path, content: str) -> None:
+    """Damaged (the manifest's checksum) or written so (the manifest rewritten to match): both refused."""
     run_dir = training.train(_config("her", "OneDSlide-v0", 10), log_dir=tmp_path, verbose=0)
-    (run_dir / "checkpoint" / checkpoints.RANDOM_STATE_FILE).write_text(content)
-    with pytest.raises(RunError, match=r"random_state\.json"):
+    path = run_dir / "checkpoint" / checkpoints.RANDOM_STATE_FILE
+    path.write_text(content)
+    with pytest.raises(RunError, match=r"random_state\.json' does not match its checksum|random_state\.json' has"):
+        training.resume(run_dir, episodes=20, progress_bar=False, verbose=0)
+    rewrite_part(run_dir / "checkpoint", checkpoints.RANDOM_STATE_FILE, content.encode())
+    with pytest.raises(RunError, match=r"Corrupt random state .*random_state\.json"):
         training.resume(run_dir, episodes=20, progress_bar=False, verbose=0)
 
 
