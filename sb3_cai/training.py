@@ -9,7 +9,8 @@ A run directory holds::
     results.csv / .json   evaluation rows: episode, timesteps, success_rate, mean_return, wall_time_s
     results_dropped.csv   (after a resume) rows evaluated after the last checkpoint of an interrupted run
     tb/                   TensorBoard event files (SB3's rollout/, train/, eval/ and sb3-cai's cai/ tags)
-    checkpoint/           model.zip, vecnormalize.pkl, cai_model.pt, replay_buffer.pkl, random_state.json, state.json
+    checkpoint/           the last complete checkpoint: manifest.json (written last) and model.zip, vecnormalize.pkl,
+                          cai_model.pt, replay_buffer.pkl, random_state.json, state.json (see sb3_cai.checkpoints)
 """
 
 from __future__ import annotations
