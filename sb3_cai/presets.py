@@ -121,10 +121,17 @@ ENV_SETTINGS: dict[str, Config] = {
 }
 
 
-#: What ``sb3-cai train`` with no arguments changes on top of the default preset and env (the schema's ``preset`` and
-#: ``env``): a short run chosen by measurement to show learning on a 2-core CPU in about 10 minutes
-#: (docs/results_sample_efficiency.md, "The default run").
-DEFAULT_RUN: Config = {"episodes": 1_000}
+#: What ``sb3-cai train`` with no arguments changes on top of the default preset and env (the schema's ``preset``,
+#: ``cai-prio``, and ``env``, 1D-Slide): a short run chosen by measurement so that every seed shows clear learning on
+#: a 2-core CPU in about 10 minutes (5 seeds: best evaluation 0.59-0.90, last 0.48-0.81; docs/results_sample_efficiency.md,
+#: "The default run"). Rank exponent 0.5 instead of the paper's 1 (with α = 1 the top 10 of 800 episodes get 40 % of the
+#: replay and runs stall) and the paper's DDPG regularisers, which keep the actor out of saturation.
+DEFAULT_RUN: Config = {
+    "episodes": 1_000,
+    "agent": {"action_l2_penalty": 1.0, "q_target_clip": "sparse"},
+    "cai": {"alpha": 0.5},
+    "eval": {"every_episodes": 100},
+}
 
 
 def make_config(preset: str | None = None, env_id: str | None = None, overrides: dict[str, Any] | None = None) -> Config:

@@ -139,7 +139,13 @@ def test_config_without_arguments_is_the_short_default_run(capsys: pytest.Captur
     config = yaml.safe_load(out)
     assert config == make_config(overrides=DEFAULT_RUN)
     assert (config["preset"], config["env"]) == (DEFAULTS["preset"], DEFAULTS["env"]) == ("cai-prio", "OneDSlide-v0")
-    assert config["episodes"] == DEFAULT_RUN["episodes"]
+    # The measured default (docs/results_sample_efficiency.md, "The default run"), written out.
+    assert (config["episodes"], config["cai"]["prioritization"], config["cai"]["alpha"]) == (1_000, "rank", 0.5)
+    assert (config["agent"]["action_l2_penalty"], config["agent"]["q_target_clip"]) == (1.0, "sparse")
+    assert (config["eval"]["every_episodes"], config["eval"]["n_episodes"]) == (100, 100)
+    # An override on top of the default run wins.
+    _, out, _ = run_cli(["config", "--set", "cai.alpha=0.7"], capsys)
+    assert yaml.safe_load(out)["cai"]["alpha"] == 0.7 and yaml.safe_load(out)["episodes"] == 1_000
     # With an explicit preset the budget is the env's.
     _, out, _ = run_cli(["config", "--preset", "her"], capsys)
     assert yaml.safe_load(out)["episodes"] == 3_000
