@@ -242,20 +242,28 @@ def trial(
     return {"outcome": "wrong", "detail": f"resume exit {code}: {err[-300:]}", **where}
 
 
-def plan(
-    reference: dict[str, Any], n_random: int, seed: int, saves: list[int] | None = None, smoke: bool = False
-) -> list[dict[str, Any]]:
-    """The kills: every step of the chosen checkpoint saves (1-based; ``None``: all; in ``--smoke``: the half-written
-    replay buffer of the second save and the manifest of the first), then random times over the run's duration."""
+def plan(reference: dict[str, Any], saves: list[int] | None = None, smoke: bool = False) -> list[int]:
+    """The checkpoint steps to kill at: every step of the chosen saves (1-based; ``None``: all; in ``--smoke``: the
+    half-written replay buffer of the second save and the manifest of the first)."""
     names = reference["steps"]
-    save_of_step = np.cumsum([name == "folder made" for name in names])  # each save starts by making its folder
-    steps = [step for step in range(1, len(names) + 1) if saves is None or save_of_step[step - 1] in saves]
     if smoke:
-        steps = [_nth(names, "replay_buffer.pkl half written", 2), _nth(names, "manifest.json written", 1)]
-    rng = np.random.default_rng(seed)
-    # Not quite to the end: the child may run faster than the reference did, and a kill after the end is no kill.
-    delays = rng.uniform(0.0, 0.9 * reference["seconds"], size=n_random)
-    return [{"step": step} for step in steps] + [{"delay": float(delay)} for delay in delays]
+        return [_nth(names, "replay_buffer.pkl half written", 2), _nth(names, "manifest.json written", 1)]
+    save_of_step = np.cumsum([name == "folder made" for name in names])  # each save starts by making its folder
+    return [step for step in range(1, len(names) + 1) if saves is None or save_of_step[step - 1] in saves]
+
+
+def timed_run(work: Path, episodes: int = EPISODES) -> float:
+    """Seconds an uninterrupted run takes from its start (configuration written) to its end, measured now: the times
+    of the random kills are drawn over it, under the load they will meet.
+
+    :param work: A fresh scratch folder.
+    :param episodes: The budget.
+    """
+    process = subprocess.Popen(train_command(work, episodes), env=child_env(), stdout=subprocess.DEVNULL)
+    started = _wait_for_start(process, work / RUN_NAME)
+    if process.wait() != 0:
+        raise RuntimeError(f"the uninterrupted run failed (exit {process.returncode})")
+    return time.time() - started
 
 
 def _nth(names: list[str], name: str, n: int) -> int:
@@ -274,18 +282,26 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="3 kills (2 at checkpoint steps, 1 at a random time)")
     args = parser.parse_args()
     n_random = 1 if args.smoke else args.random
+    trials: list[dict[str, Any]] = []
+
+    def run(kill: dict[str, Any]) -> None:
+        result = trial(work / f"trial_{len(trials)}", reference, **kill, in_process_resume=args.in_process_resume)
+        trials.append(result)
+        where = f"step {result['step']:>2} ({result['name']})" if "step" in result else f"at {result['delay']:.2f} s"
+        print(f"{len(trials):>3}  {where:<48} {result['outcome']:<10} {result['detail']}", flush=True)
+
     with tempfile.TemporaryDirectory(prefix="kill_resume_") as scratch:
         work = Path(scratch)
         reference = reference_run(work, args.episodes)
-        saves = [int(save) for save in args.saves.split(",")] if args.saves else None
-        kills = plan(reference, n_random, args.seed, saves, args.smoke)
-        print(f"uninterrupted run: {reference['seconds']:.1f} s, {len(reference['steps'])} checkpoint steps")
-        trials = []
-        for index, kill in enumerate(kills):
-            result = trial(work / f"trial_{index}", reference, **kill, in_process_resume=args.in_process_resume)
-            trials.append(result)
-            where = f"step {result['step']:>2} ({result['name']})" if "step" in result else f"at {result['delay']:.2f} s"
-            print(f"{index + 1:>3}/{len(kills)}  {where:<48} {result['outcome']:<8} {result['detail']}", flush=True)
+        print(f"uninterrupted run: {len(reference['steps'])} checkpoint steps")
+        for step in plan(reference, [int(save) for save in args.saves.split(",")] if args.saves else None, args.smoke):
+            run({"step": step})
+        if n_random:
+            # Timed now, under the load the random kills will meet (the step kills' runs may have met another).
+            seconds = timed_run(work / "timing", args.episodes)
+            print(f"random kills over the {seconds:.1f} s of an uninterrupted run started now")
+            for delay in np.random.default_rng(args.seed).uniform(0.0, seconds, n_random):
+                run({"delay": float(delay)})
     counts = Counter(result["outcome"] for result in trials)
     figures: dict[str, Any] = {key: counts.get(key, 0) for key in ("exact", "refused", "wrong")}
     figures = {"kills": sum(figures.values()), **figures, "not_killed": counts.get("not killed", 0)}
