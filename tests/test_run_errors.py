@@ -58,7 +58,8 @@ def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
 def test_bad_start_is_one_line_and_leaves_nothing(
     argv: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    command = ["train", "--preset", "cai-all", *argv, "--log-dir", str(tmp_path), "--episodes", "2", *tiny()]
+    # The bad value last: a later --set wins over the tiny run's own.
+    command = ["train", "--preset", "cai-all", "--log-dir", str(tmp_path), "--episodes", "2", *tiny(), *argv]
     for _ in range(2):  # the same command again says the same, not "already holds a run"
         code, err = run(command, capsys)
         assert code == 2, err
