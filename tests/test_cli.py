@@ -476,6 +476,7 @@ def test_resume_of_a_run_saved_before_new_keys(
         del saved["cai"][key]
     saved["cai"]["n_actions"] = 6  # a saved value that differs from the default must survive
     (run_dir / "config.yaml").write_text(yaml.safe_dump(saved))
+    (run_dir / training.STARTED_CONFIG_FILE).unlink()  # older runs kept no copy of their starting configuration
     seen: dict[str, Any] = {}
     original_learn = training._learn
 
