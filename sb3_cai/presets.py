@@ -124,8 +124,9 @@ ENV_SETTINGS: dict[str, Config] = {
 #: What ``sb3-cai train`` with no arguments changes on top of the default preset and env (the schema's ``preset``,
 #: ``cai-prio``, and ``env``, 1D-Slide): a short run chosen by measurement so that every seed shows clear learning on
 #: a 2-core CPU in about 10 minutes (5 seeds: best evaluation 0.59-0.90, last 0.48-0.81; docs/results_sample_efficiency.md,
-#: "The default run"). Rank exponent 0.5 instead of the paper's 1 (with α = 1 the top 10 of 800 episodes get 40 % of the
-#: replay and runs stall) and the paper's DDPG regularisers, which keep the actor out of saturation.
+#: "The default run"). The paper's DDPG regularisers are what makes 1D-Slide learn reliably (plain SB3 DDPG with
+#: α = 1: 0.34 ± 0.27 over 5 seeds); the rank exponent 0.5 was the measured candidate (α = 1 with the regularisers
+#: learned as well in 7 screened seeds).
 DEFAULT_RUN: Config = {
     "episodes": 1_000,
     "agent": {"action_l2_penalty": 1.0, "q_target_clip": "sparse"},
