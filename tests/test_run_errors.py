@@ -162,11 +162,20 @@ def test_resume_applies_the_keys_that_may_change(
 # --------------------------------------------------------------------------------------------- signals
 
 
-def start_run(log_dir: Path, episodes: int, slow: bool = False) -> subprocess.Popen[str]:
+#: The signal tests' run: one checkpoint at the end only, evaluations every 5 episodes, and enough gradient steps per
+#: episode that the run is still going when the signal comes, also on a fast machine.
+SIGNAL_RUN = ("--set", "checkpoint.every_episodes=1000", "--set", "eval.every_episodes=5", "--set", "agent.gradient_steps=50")
+
+
+def signal_run_argv(log_dir: Path, episodes: int) -> list[str]:
     argv = ["train", "--preset", "cai-prio", "--episodes", str(episodes), "--log-dir", str(log_dir)]
-    argv += tiny("--set", "checkpoint.every_episodes=1000", "--set", "eval.every_episodes=5")
+    return argv + tiny(*SIGNAL_RUN)
+
+
+def start_run(log_dir: Path, episodes: int, slow: bool = False) -> subprocess.Popen[str]:
+    argv = signal_run_argv(log_dir, episodes)
     if slow:
-        argv += ["--set", "agent.gradient_steps=400"]
+        argv += ["--set", "agent.gradient_steps=5000"]  # seconds per episode: both signals come within one
     return subprocess.Popen(
         [sys.executable, "-m", "sb3_cai", *argv],
         stdout=subprocess.PIPE,
@@ -208,8 +217,7 @@ def test_signal_writes_a_checkpoint_and_the_resume_is_the_uninterrupted_run(
     code, err = run(["train", "--resume", str(run_dir)], capsys)
     assert code == 0, err
     straight = tmp_path / "straight"
-    assert cli.main(["train", "--preset", "cai-prio", "--episodes", "25", "--log-dir", str(straight), *tiny(
-        "--set", "checkpoint.every_episodes=1000", "--set", "eval.every_episodes=5")]) == 0  # fmt: skip
+    assert cli.main(signal_run_argv(straight, 25)) == 0
 
     def rows(path: Path) -> list[list[str]]:
         return [line.split(",")[:4] for line in (path / "results.csv").read_text().splitlines()]
