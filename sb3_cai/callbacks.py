@@ -63,6 +63,17 @@ def _raw_observation(model: OffPolicyAlgorithm) -> np.ndarray:
     return np.asarray(obs["observation"], dtype=np.float32).reshape(model.n_envs, -1)
 
 
+def resolve_cai_device(device: str | th.device | None) -> str | th.device | None:
+    """The device the CAI model is put on: ``"auto"`` is CUDA where a GPU is available and ``None`` (the model stays
+    where it is built, on the CPU) elsewhere; any other value as it is.
+
+    :param device: ``"auto"``, a torch device (or its name) or ``None``
+    """
+    if isinstance(device, str) and device == "auto":
+        return "cuda" if th.cuda.is_available() else None
+    return device
+
+
 class CAIModelTrainingCallback(BaseCallback):
     """
     Trains the CAI forward model from the replay buffer on a schedule and rescores the buffer after each round.
@@ -101,7 +112,8 @@ class CAIModelTrainingCallback(BaseCallback):
         ``full_rescore_every`` episodes (and on the first round) when the whole buffer is rescored; ``None``: always
         rescore everything (the paper). The supplementary reports newest 1,000 / full every 1,000 at small loss
     :param full_rescore_every: episodes between full rescores when ``rescore_newest_only`` is set
-    :param device: torch device of a built model/scorer/trainer (``None``: theirs)
+    :param device: torch device of a built or loaded model and of a built scorer and trainer (``None``: theirs, the
+        CPU for a built model; ``"auto"``: CUDA where available, else the CPU; see :func:`resolve_cai_device`)
     :param seed: seed of a built scorer and trainer
     :param verbose: 1 prints one line per round
     """
@@ -118,11 +130,12 @@ class CAIModelTrainingCallback(BaseCallback):
         round_settings: RoundSettings | dict[str, Any] | None = None,
         rescore_newest_only: int | None = CAISettings.rescore_newest_only,
         full_rescore_every: int = 1_000,
-        device: str | th.device | None = None,
+        device: str | th.device | None = CAISettings.device,
         seed: int | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
+        device = resolve_cai_device(device)
         if scorer is not None and cai_model is None:
             cai_model = scorer.model  # type: ignore[assignment]
         if trainer is not None and cai_model is None:

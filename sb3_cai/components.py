@@ -173,6 +173,7 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
         "trainer_kwargs": {"lr": cai["model_lr"], "precision": cai["model_precision"], "fused": cai["model_fused_adam"]},
         "round_settings": {key: cai[key] for key in ROUND_KEYS},
         "rescore_newest_only": cai["rescore_newest_only"],
+        "device": cai["device"],
     }
 
 

@@ -183,6 +183,8 @@ class CAISettings:
     :param min_delta: improvement of the validation NLL that counts [RoundSettings]
     :param rescore_newest_only: rescore only the newest this many episodes between full rescores (``null``: always
         everything, the paper) [CAIModelTrainingCallback]
+    :param device: torch device of the CAI model, its trainer and scorer, independent of the agent's (``auto``: CUDA
+        where available, else the CPU) [CAIModelTrainingCallback]
     """
 
     prioritization: str = setting("uniform", _one_of(*PRIORITIZATIONS))
@@ -220,6 +222,7 @@ class CAISettings:
     patience: int = setting(2, _at_least(1))
     min_delta: float = setting(0.01, _at_least(0))
     rescore_newest_only: int | None = None
+    device: str = "auto"
 
 
 @dataclass(frozen=True)

@@ -289,10 +289,7 @@ def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallba
     training_callback: CAIModelTrainingCallback | None = None
     diagnostics: BaseCallback | None = None
     if components.training_kwargs is not None:
-        device = config["agent"]["device"]
-        training_callback = CAIModelTrainingCallback(
-            **components.training_kwargs, device=None if device == "auto" else device, seed=config["seed"]
-        )
+        training_callback = CAIModelTrainingCallback(**components.training_kwargs, seed=config["seed"])
         diagnostics = CAIDiagnosticsCallback(training_callback)
     exploration_callback: BaseCallback | None = None
     if components.exploration_kwargs is not None:
@@ -327,14 +324,14 @@ def check_startable(config: Config) -> None:
             raise ConfigError(f"Environment {config['env']!r} has no compute_reward(achieved_goal, desired_goal, info)")
     finally:
         env.close()
-    device = config["agent"]["device"]
-    if device != "auto":
-        try:
-            th.device(device)
-        except RuntimeError:
-            raise ConfigError(
-                f"Configuration value agent.device={device!r} is not a torch device (auto, cpu, cuda, ...)"
-            ) from None
+    for key in ("agent", "cai"):
+        device = config[key]["device"]
+        if device != "auto":
+            try:
+                th.device(device)
+            except RuntimeError:
+                message = f"Configuration value {key}.device={device!r} is not a torch device (auto, cpu, cuda, ...)"
+                raise ConfigError(message) from None
     if config["agent"]["buffer_size"] < config["n_envs"] * horizon:
         raise ConfigError(
             f"Configuration value agent.buffer_size={config['agent']['buffer_size']} holds less than one episode of each "

@@ -23,6 +23,7 @@ SIGNATURE_DEFAULTS: list[tuple[str, str, str, Any]] = [
     ("sb3_cai.wrappers:CAIBonusWrapper", "extrinsic_scale", "extrinsic_scale", CAISettings),
     ("sb3_cai.callbacks:ActiveExplorationCallback", "eps", "active_eps", CAISettings),
     ("sb3_cai.callbacks:CAIModelTrainingCallback", "rescore_newest_only", "rescore_newest_only", CAISettings),
+    ("sb3_cai.callbacks:CAIModelTrainingCallback", "device", "device", CAISettings),
     ("sb3_cai.influence.scorer:CAIScorer", "n_actions", "n_actions", CAISettings),
     ("sb3_cai.influence.model:CAIModel", "hidden_sizes", "hidden_sizes", CAISettings),
     ("sb3_cai.influence.model:CAIModel", "activation", "activation", CAISettings),
@@ -124,3 +125,40 @@ def test_configuration_commands_run_without_torch() -> None:
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_cai_device_auto_is_cuda_where_available(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``cai.device`` is the CAI model's own: ``auto`` takes CUDA where there is a GPU, whatever the agent's device."""
+    import torch as th
+
+    from sb3_cai.callbacks import CAIModelTrainingCallback, resolve_cai_device
+    from sb3_cai.components import run_components
+
+    monkeypatch.setattr(th.cuda, "is_available", lambda: False)
+    assert resolve_cai_device("auto") is None and CAIModelTrainingCallback().device is None
+    monkeypatch.setattr(th.cuda, "is_available", lambda: True)
+    assert resolve_cai_device("auto") == "cuda" and CAIModelTrainingCallback().device == "cuda"
+    assert resolve_cai_device("cpu") == "cpu" and resolve_cai_device(None) is None
+    config = make_config("cai-prio", "OneDSlide-v0", {"agent": {"device": "cpu"}, "cai": {"device": "cuda:1"}})
+    training = run_components(config, 30).training_kwargs
+    assert training is not None and training["device"] == "cuda:1"
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs CUDA")
+def test_cai_rounds_run_on_cuda_beside_a_cpu_agent(tmp_path: Any) -> None:
+    """With a GPU, ``cai.device=cuda`` trains and scores the CAI model there while the agent stays on the CPU."""
+    import torch as th
+    from helpers import TINY_RUN_OVERRIDES
+
+    from sb3_cai import training
+    from sb3_cai.config import parse_overrides
+
+    overrides = parse_overrides([*TINY_RUN_OVERRIDES, "agent.device=cpu", "cai.device=cuda", "episodes=12"])
+    config = make_config("cai-all", "OneDSlide-v0", overrides)
+    callbacks = training.build_cai_callbacks(config)
+    env = training.make_vec_env(config)
+    agent = training.build_agent(config, env, tensorboard_log=None)
+    agent.learn(12 * 30, callback=[cb for cb in callbacks if cb is not None])
+    model = callbacks[0].cai_model  # type: ignore[union-attr]
+    assert next(model.parameters()).device.type == "cuda" and agent.device.type == "cpu"
+    assert callbacks[0].n_rounds >= 1 and th.isfinite(th.as_tensor(agent.replay_buffer.transition_scores)).any()

@@ -48,6 +48,7 @@ def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
         (["--set", "agent.net_arch=[]"], "agent.net_arch=[] must be a list of positive integers"),
         (["--seed", "-1"], "seed=-1 is out of range"),
         (["--set", "agent.device=tpu"], "agent.device='tpu' is not a torch device"),
+        (["--set", "cai.device=tpu"], "cai.device='tpu' is not a torch device"),
         (["--set", "agent.buffer_size=10"], "agent.buffer_size=10 holds less than one episode"),
         (["--n-envs", "2", "--set", "agent.buffer_size=45"], "agent.buffer_size=45 holds less than one episode of each env"),
         (["--set", "cai.max_var=0.5"], "cai.max_var=0.5 is out of range"),
