@@ -167,6 +167,10 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
 }
 
 
+#: ``cai`` keys added to sb3-cai after the runs of tests/data/preset_runs were saved, with their defaults.
+ADDED_SINCE_THE_RUNS = {"device": "auto"}
+
+
 def model_round_settings(config: dict[str, Any]) -> tuple[Any, ...]:
     """How the model-training callback built from ``config`` ends and rescores a round: early stopping, validation
     interval, check before the round, restore the best weights, newest-episodes rescoring, trainer precision / Adam."""
@@ -201,7 +205,7 @@ def test_cai_prio_fast_is_cai_prio_with_the_cheap_model_rounds_of_the_fetchpush_
     assert {**fast, "preset": "cai-prio"} == arm
     run_dir = REPO / "tests" / "data" / "preset_runs" / "FetchPush-v4_cai-prio-fast_s0"
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    assert saved["cai"] == {**fast["cai"], "model_precision": "bfloat16"}
+    assert {**saved["cai"], **ADDED_SINCE_THE_RUNS} == {**fast["cai"], "model_precision": "bfloat16"}
     assert model_round_settings(fast) == (True, 500, True, True, 1000, {"lr": 8e-4, "precision": "auto", "fused": True})
     # The paper's own preset keeps the paper's procedure.
     paper = make_config("cai-prio", "FetchPush-v4")
@@ -227,7 +231,8 @@ def test_es_presets_are_the_arms_of_the_fetchpickandplace_runs(preset: str, arm_
     run_dir = REPO / "tests" / "data" / "preset_runs" / f"FetchPickAndPlace-v4_{preset}_s0"
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     for section in ("agent", "her", "cai", "eval"):
-        assert saved[section] == config[section], section
+        added = ADDED_SINCE_THE_RUNS if section == "cai" else {}
+        assert {**saved[section], **added} == config[section], section
     assert model_round_settings(config) == (
         True,
         1000,
