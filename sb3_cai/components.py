@@ -80,7 +80,7 @@ def run_components(config: Config, horizon: int) -> RunComponents:
     if uses_regularized_ddpg(config):
         agent_kwargs.update(action_l2_penalty=agent["action_l2_penalty"], q_target_clip=q_target_clip_bounds(config))
     return RunComponents(
-        algo="regularized_ddpg" if uses_regularized_ddpg(config) else config["algo"],
+        algo=agent_algo(config),
         agent_kwargs=agent_kwargs,
         action_noise_sigma=agent["action_noise_sigma"] if config["algo"] in ("ddpg", "td3") else None,
         cai_buffer=uses_cai_model(config),
@@ -89,6 +89,15 @@ def run_components(config: Config, horizon: int) -> RunComponents:
         training_kwargs=training_callback_kwargs(config) if uses_cai_model(config) else None,
         exploration_kwargs=exploration_callback_kwargs(config),
     )
+
+
+def agent_algo(config: Config) -> str:
+    """The algorithm that trains a run: ``config["algo"]``, or ``regularized_ddpg`` for DDPG with the paper's
+    regularisers (:class:`~sb3_cai.ddpg.RegularizedDDPG`).
+
+    :param config: A full configuration.
+    """
+    return "regularized_ddpg" if uses_regularized_ddpg(config) else config["algo"]
 
 
 def uses_cai_model(config: Config) -> bool:

@@ -15,6 +15,7 @@ This module imports neither torch nor SB3 (``sb3-cai presets`` and ``sb3-cai con
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import signal
 from collections.abc import Callable, Iterable, Mapping
@@ -474,6 +475,7 @@ _SECTIONS: dict[str, type] = {
 }
 
 
+@functools.cache  # the schema is fixed: read each class's rules once (components check their arguments often)
 def _rules(settings: type) -> dict[str, Rule]:
     return {f.name: f.metadata["rule"] for f in fields(settings) if "rule" in f.metadata}
 
@@ -528,10 +530,17 @@ def validate_config(config: Config) -> None:
     _validate_schedule(cai)
     try:
         check_stop_at_success(config["eval"]["stop_at_success"], config["eval"]["n_episodes"])
-        if cai["active"]:
-            check_exploration_probabilities(cai["active_eps"], agent["random_eps"])
     except ValueError as error:
-        raise ConfigError(str(error).replace("eps=", "cai.active_eps=").replace("random_eps=", "agent.random_eps=")) from None
+        raise ConfigError(str(error)) from None
+    if cai["active"]:
+        try:  # each value's own range is a schema rule checked above: what can fail here is their sum
+            check_exploration_probabilities(cai["active_eps"], agent["random_eps"])
+        except ValueError:
+            total = cai["active_eps"] + agent["random_eps"]
+            raise ConfigError(
+                f"cai.active_eps={cai['active_eps']} + agent.random_eps={agent['random_eps']} = {total} exceeds 1 "
+                "(both are per-step probabilities)"
+            ) from None
     newest = cai["rescore_newest_only"]
     if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
         raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")

@@ -48,7 +48,7 @@ from sb3_cai.checkpoints import (
     open_checkpoint,
     required_parts,
 )
-from sb3_cai.components import RunComponents, bonus_wrapper_kwargs, run_components
+from sb3_cai.components import agent_algo, bonus_wrapper_kwargs, run_components
 from sb3_cai.config import (
     DEFAULTS,
     Config,
@@ -150,7 +150,7 @@ def agent_class(config: Config) -> type[OffPolicyAlgorithm]:
 
     :param config: The run configuration.
     """
-    return _agent_class(run_components(config, horizon=1).algo)
+    return _agent_class(agent_algo(config))
 
 
 def _agent_class(algo: str) -> type[OffPolicyAlgorithm]:
@@ -285,7 +285,7 @@ def build_cai_callbacks(config: Config) -> tuple[BaseCallback | None, BaseCallba
     """
     from sb3_cai.callbacks import ActiveExplorationCallback, CAIDiagnosticsCallback, CAIModelTrainingCallback
 
-    components: RunComponents = run_components(config, horizon=1)
+    components = run_components(config, episode_length(config["env"]))
     training_callback: CAIModelTrainingCallback | None = None
     diagnostics: BaseCallback | None = None
     if components.training_kwargs is not None:

@@ -54,6 +54,10 @@ def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
         (["--set", "cai.max_var=0.5"], "cai.max_var=0.5 is out of range"),
         (["--set", "cai.model_batch_size=1"], "cai.model_batch_size=1 is out of range"),
         (["--set", "cai.n_candidates=1"], "cai.n_candidates=1 is out of range"),
+        (
+            ["--set", "cai.active_eps=0.6", "--set", "agent.random_eps=0.6"],
+            "cai.active_eps=0.6 + agent.random_eps=0.6 = 1.2 exceeds 1",
+        ),
     ],
 )
 def test_bad_start_is_one_line_and_leaves_nothing(
