@@ -276,6 +276,31 @@ class CAIHerReplayBuffer(HerReplayBuffer):
             fn, starts, envs, lengths, self.score_batch_size if batch_size is None else int(batch_size)
         )
 
+    def store_scores(
+        self, start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray, episode_ids: np.ndarray, scores: np.ndarray
+    ) -> int:
+        """
+        Store transition scores computed elsewhere (a pipelined model round's worker) for those of the given episodes
+        that are still stored; episodes overwritten since are skipped.
+
+        :param start_rows: First row of each episode
+        :param env_indices: Column of each episode
+        :param lengths: Transitions of each episode
+        :param episode_ids: Finishing number of each episode (``episode_scores().episode_ids``), which tells an
+            episode from a newer one stored at the same cell
+        :param scores: float32 scores of their transitions, episode after episode
+        :return: Number of transitions stored
+        """
+        starts, envs = np.asarray(start_rows, dtype=np.int64), np.asarray(env_indices, dtype=np.int64)
+        lengths = np.asarray(lengths, dtype=np.int64)
+        if scores.shape != (int(lengths.sum()),):
+            raise ValueError(f"need one score per transition ({int(lengths.sum())}), got shape {scores.shape}")
+        current = (self.ep_length[starts, envs] == lengths) & (self._book.episode_id_at_start[starts, envs] == episode_ids)
+        if not current.any():
+            return 0
+        self._book.set_scores(starts[current], envs[current], lengths[current], scores[np.repeat(current, lengths)])
+        return int(lengths[current].sum())
+
     # ------------------------------------------------------------------ storage hooks
 
     def add(  # type: ignore[override]

@@ -28,9 +28,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_cai.buffers import CAIHerReplayBuffer
-from sb3_cai.config import CAISettings, check_exploration_probabilities, check_setting
+from sb3_cai.config import CAISettings, check_exploration_probabilities, check_round_lag, check_setting
 from sb3_cai.exploration import SampleActionHook
 from sb3_cai.influence.model import CAIModel
+from sb3_cai.influence.pipeline import PendingRound, RoundRequest, RoundWorker, replay_delta, scorer_replica_kwargs, to_cpu
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.random_state import generator_state, own_generator, set_generator_state
@@ -114,6 +115,12 @@ class CAIModelTrainingCallback(BaseCallback):
     :param full_rescore_every: episodes between full rescores when ``rescore_newest_only`` is set
     :param device: torch device of a built or loaded model and of a built scorer and trainer (``None``: theirs, the
         CPU for a built model; ``"auto"``: CUDA where available, else the CPU; see :func:`resolve_cai_device`)
+    :param pipeline: run each round's training and rescoring in a worker process while the agent goes on
+        (:mod:`sb3_cai.influence.pipeline`); the round takes effect ``round_lag`` episodes after it started, and
+        :meth:`train_round` returns before it is done. ``False``: the paper's synchronous rounds
+    :param round_lag: with ``pipeline``, the finished episodes between the start of a round and the moment its weights
+        and scores take effect (the agent waits there for the worker if it is not done); smaller than the schedule's
+        ``train_every``. With 0 a pipelined run equals a synchronous one
     :param seed: seed of a built scorer and trainer
     :param verbose: 1 prints one line per round
     """
@@ -131,11 +138,14 @@ class CAIModelTrainingCallback(BaseCallback):
         rescore_newest_only: int | None = CAISettings.rescore_newest_only,
         full_rescore_every: int = 1_000,
         device: str | th.device | None = CAISettings.device,
+        pipeline: bool = CAISettings.pipeline,
+        round_lag: int = CAISettings.round_lag,
         seed: int | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
         device = resolve_cai_device(device)
+        check_setting(CAISettings, "round_lag", round_lag)
         if scorer is not None and cai_model is None:
             cai_model = scorer.model  # type: ignore[assignment]
         if trainer is not None and cai_model is None:
@@ -155,6 +165,10 @@ class CAIModelTrainingCallback(BaseCallback):
         self.rescore_newest_only = rescore_newest_only
         self.full_rescore_every = int(full_rescore_every)
         self.device = device
+        self.pipeline = bool(pipeline)
+        self.round_lag = int(round_lag)
+        if self.pipeline:
+            check_round_lag(self.round_lag, self.schedule.train_every)
         self.seed = seed
 
         #: Finished episodes seen (over all envs, across ``learn()`` calls and resumes).
@@ -166,6 +180,9 @@ class CAIModelTrainingCallback(BaseCallback):
         #: Cumulative seconds spent training the model and rescoring (for overhead measurements).
         self.train_seconds = 0.0
         self.rescore_seconds = 0.0
+        #: Cumulative seconds the agent waited for pipelined rounds at their hand-over, and the worker's CPU seconds.
+        self.wait_seconds = 0.0
+        self.worker_cpu_seconds = 0.0
         #: Cumulative transitions rescored after rounds (for overhead measurements).
         self.rescored_transitions = 0
         #: Metrics of the last round (the values logged under ``cai/``).
@@ -177,6 +194,9 @@ class CAIModelTrainingCallback(BaseCallback):
         self._state_providers: dict[str, Callable[[], dict[str, Any]]] = {}
         #: What :meth:`load` read for the companions (each takes its own entry).
         self.loaded_companion_state: dict[str, dict[str, Any]] = {}
+        #: The pipelined round that started and has not taken effect yet, and the worker that runs rounds.
+        self.pending_round: PendingRound | None = None
+        self._worker: RoundWorker | None = None
 
     def register_state(self, name: str, provide: Callable[[], dict[str, Any]]) -> None:
         """Save a companion's state in this callback's file (:class:`CAIDiagnosticsCallback`'s window of labelled
@@ -242,6 +262,12 @@ class CAIModelTrainingCallback(BaseCallback):
         for name, rng in self._generators().items():
             if name in self._pending_rng_states:
                 set_generator_state(rng, self._pending_rng_states.pop(name))
+        if self.pipeline:
+            # The worker rebuilds both from their arguments, and skipping the rescoring draws needs PCG64's advance().
+            if not isinstance(self.cai_model, CAIModel) or not isinstance(self.scorer, CAIScorer):
+                raise TypeError("pipeline=True needs a CAIModel and a CAIScorer (the worker process rebuilds them)")
+            if not hasattr(self.scorer.rng.bit_generator, "advance"):
+                raise TypeError("pipeline=True needs a scorer generator that can advance() (NumPy's default PCG64)")
 
     def _generators(self) -> dict[str, np.random.Generator]:
         """The generators of the scorer and the trainer (where they have them)."""
@@ -262,6 +288,8 @@ class CAIModelTrainingCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._episodes_at_last_check = self.n_episodes
+        if self.pipeline and self._worker is None:
+            self._worker = RoundWorker()  # started now, so that it is up by the first round
         if self.n_rounds > 0:
             # Resumed (or a second learn()): the model is trained, so the buffer scores with it.
             assert self.scorer is not None
@@ -278,22 +306,37 @@ class CAIModelTrainingCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         before, self._episodes_at_last_check = self._episodes_at_last_check, self.n_episodes
+        self._hand_over_if_due()
         if self.schedule.round_due(before, self.n_episodes):
             self.train_round()
+            self._hand_over_if_due()  # round_lag 0
+
+    def _on_training_end(self) -> None:
+        # The worker lives as long as learn(); a round in flight is finished now and takes effect when it is due.
+        if self.pending_round is not None and self.pending_round.result is None:
+            self._collect()
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     # ------------------------------------------------------------------ rounds
 
     def train_round(self) -> dict[str, float]:
         """
         Run one training round for the current episode count (as the schedule says), then rescore and log.
-        Called by the callback itself; public so that a round can be forced (e.g. after loading a buffer).
+        Called by the callback itself; public so that a round can be forced (e.g. after loading a buffer). With
+        ``pipeline`` the round is only started here (in the worker); it takes effect ``round_lag`` episodes later.
 
         :return: the round's metrics (also in :attr:`last_round_metrics`); empty when the schedule says no training
+            or the round was started in the worker
         """
         assert self.trainer is not None and self.scorer is not None
         episode_index = max(self.n_episodes - 1, 0)
         n_batches = self.schedule.n_batches(episode_index)
         if n_batches == 0:
+            return {}
+        if self.pipeline:
+            self._start_round(episode_index, n_batches)
             return {}
         buffer = self.buffer
         start = time.perf_counter()
@@ -310,31 +353,159 @@ class CAIModelTrainingCallback(BaseCallback):
 
         buffer.set_score_fn(self.scorer)
         unchanged = bool(fit.get("model_unchanged", 0.0)) and self.n_rounds > 1
-        full = (
+        n_rescored, rescore_seconds = (0, 0.0) if unchanged else self._timed_rescore(self._full_rescore_due(self.n_rounds))
+        return self._record_round(episode_index, fit, train_seconds, rescore_seconds, n_rescored)
+
+    def _full_rescore_due(self, round_number: int) -> bool:
+        """Whether round ``round_number`` (1: the first) rescores the whole buffer now."""
+        return (
             self.rescore_newest_only is None
-            or self.n_rounds == 1
+            or round_number == 1
             or self.n_episodes - self.last_full_rescore_episodes >= self.full_rescore_every
         )
-        n_rescored, rescore_seconds = (0, 0.0) if unchanged else self._timed_rescore(full=full)
 
+    def _record_round(
+        self,
+        episode_index: int,
+        fit: dict[str, float],
+        train_seconds: float,
+        rescore_seconds: float,
+        n_rescored: int,
+        extra: dict[str, float] | None = None,
+    ) -> dict[str, float]:
+        """Log a finished round's metrics under ``cai/`` and keep them in :attr:`last_round_metrics`."""
         metrics: dict[str, float] = {
             "round": float(self.n_rounds),
             "episodes": float(self.n_episodes),
             "train_seconds": train_seconds,
             "rescore_seconds": rescore_seconds,
             "n_rescored": float(n_rescored),
+            **(extra or {}),
             **{k: float(v) for k, v in fit.items()},
-            **{key: float(value) for key, value in buffer.score_stats().items() if np.isfinite(value)},
+            **{key: float(value) for key, value in self.buffer.score_stats().items() if np.isfinite(value)},
         }
         self.last_round_metrics = metrics
         for key, value in metrics.items():
             self.logger.record(f"cai/{key}", value)
         if self.verbose >= 1:
             print(
-                f"CAI round {self.n_rounds} at episode {episode_index}: {fit.get('n_batches', n_batches):.0f} batches, "
+                f"CAI round {self.n_rounds} at episode {episode_index}: {fit.get('n_batches', 0.0):.0f} batches, "
                 f"nll {metrics.get('model_nll', float('nan')):.3f}, train {train_seconds:.1f}s, rescore {rescore_seconds:.1f}s"
             )
         return metrics
+
+    # ------------------------------------------------------------------ pipelined rounds
+
+    def _start_round(self, episode_index: int, n_batches: int) -> None:
+        """Send the round to the worker; it takes effect at ``n_episodes + round_lag`` (see :meth:`_hand_over_if_due`)."""
+        assert self.trainer is not None and isinstance(self.scorer, CAIScorer) and isinstance(self.cai_model, CAIModel)
+        if self.pending_round is not None:  # several envs can cross the next round before the last one was due
+            self._hand_over()
+        if self._worker is None:
+            self._worker = RoundWorker()
+        buffer = self.buffer
+        table = buffer.episode_scores()
+        n_table = int(table.lengths.shape[0])
+        # The decisions of a synchronous round, made now: the round will be number n_rounds + 1.
+        first_round = self.n_rounds == 0
+        full = self._full_rescore_due(self.n_rounds + 1)
+        first = 0 if full or self.rescore_newest_only is None else max(n_table - self.rescore_newest_only, 0)
+        # The rescoring draws K candidates per state from the scorer's stream; the main process skips past them.
+        rng = self.scorer.rng
+        before = generator_state(rng)
+        draws = int(table.lengths[first:].sum()) * self.scorer.n_actions * self.scorer.action_dim
+        rng.bit_generator.advance(draws)  # type: ignore[attr-defined]  # checked in build(): PCG64 and its kin
+        request = RoundRequest(
+            model_kwargs=self.cai_model.get_constructor_kwargs(),
+            model_state=to_cpu(self.cai_model.state_dict()),
+            trainer_kwargs=self.trainer.replica_kwargs(),
+            optimizer_state=to_cpu(self.trainer.optimizer.state_dict()),
+            trainer_rng_states={
+                "trainer": generator_state(self.trainer.rng),
+                "trainer_pool": generator_state(self.trainer.pool_rng),
+            },
+            n_updates=self.trainer.n_updates,
+            n_batches=n_batches,
+            recent_fraction=self.schedule.recent_fraction(episode_index),
+            recent_episodes=self.schedule.recent_episodes,
+            settings=self.round_settings,
+            rescore_first=first,
+            skip_rescore_if_unchanged=not first_round,
+            scorer_kwargs=scorer_replica_kwargs(self.scorer),
+            scorer_rng_state=before,
+            score_batch_size=buffer.score_batch_size,
+            device=str(self.trainer.device),
+            delta=replay_delta(buffer, self._worker.mirror_id),
+        )
+        self._worker.submit(request)
+        newest_id = int(table.episode_ids[-1]) if n_table else -1
+        self.pending_round = PendingRound(
+            self.n_episodes, self.n_episodes + self.round_lag, newest_id, full, before, generator_state(rng)
+        )
+
+    def _collect(self) -> float:
+        """Wait for the round in flight and keep its result in :attr:`pending_round`; returns the seconds waited."""
+        assert self.pending_round is not None and self._worker is not None
+        start = time.perf_counter()
+        self.pending_round.result = self._worker.result()
+        return time.perf_counter() - start
+
+    def _hand_over_if_due(self) -> None:
+        if self.pending_round is not None and self.n_episodes >= self.pending_round.due_episodes:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        """Put the pending round's weights, trainer state and scores into effect (waiting for it if needed)."""
+        assert self.pending_round is not None and self.trainer is not None and self.cai_model is not None
+        assert self.scorer is not None
+        pending = self.pending_round
+        wait_seconds = self._collect() if pending.result is None else 0.0
+        result = pending.result
+        assert result is not None
+        self.pending_round = None
+        self.cai_model.load_state_dict(result.model_state)
+        self.trainer.load_optimizer_state(result.optimizer_state)
+        set_generator_state(self.trainer.rng, result.trainer_rng_states["trainer"])
+        set_generator_state(self.trainer.pool_rng, result.trainer_rng_states["trainer_pool"])
+        self.trainer.n_updates = result.n_updates
+        self.n_rounds += 1
+        buffer = self.buffer
+        buffer.set_score_fn(self.scorer)
+        start = time.perf_counter()
+        n_rescored = 0
+        if result.did_rescore:
+            rescored = result.rescored
+            n_rescored = buffer.store_scores(
+                rescored["start_rows"], rescored["env_indices"], rescored["lengths"], rescored["episode_ids"], result.scores
+            )
+            # Episodes finished since the round started were scored with the old model: rescore them with the new one.
+            newer = int(np.count_nonzero(buffer.episode_scores().episode_ids > pending.newest_id))
+            if newer > 0:
+                n_rescored += buffer.rescore(self.scorer, newest_episodes=newer)
+            if pending.full:
+                self.last_full_rescore_episodes = pending.submitted_episodes
+        elif generator_state(self.scorer.rng) == pending.scorer_state_after:
+            # Nothing rescored and nothing drawn since the start: leave the stream where a synchronous round would.
+            set_generator_state(self.scorer.rng, pending.scorer_state_before)
+        main_rescore_seconds = time.perf_counter() - start
+        self.rescored_transitions += n_rescored
+        self.train_seconds += result.train_seconds
+        self.rescore_seconds += result.rescore_seconds + main_rescore_seconds
+        self.wait_seconds += wait_seconds
+        self.worker_cpu_seconds += result.cpu_seconds
+        extra = {
+            "started_episodes": float(pending.submitted_episodes),
+            "wait_seconds": wait_seconds,
+            "worker_cpu_seconds": result.cpu_seconds,
+        }
+        self._record_round(
+            max(pending.submitted_episodes - 1, 0),
+            result.fit,
+            result.train_seconds,
+            result.rescore_seconds + main_rescore_seconds,
+            n_rescored,
+            extra,
+        )
 
     def _timed_rescore(self, full: bool) -> tuple[int, float]:
         start = time.perf_counter()
@@ -359,11 +530,16 @@ class CAIModelTrainingCallback(BaseCallback):
         generators, so that a resumed run draws the same candidates and minibatches as an uninterrupted one. The
         replay buffer (with its scores) is saved by SB3's ``model.save_replay_buffer``.
 
+        A pipelined round that started and has not taken effect is saved with its result (this waits for the worker
+        if it is still running), so that a resumed run puts it into effect at the same episode.
+
         :param path: file to write (``torch.save`` format, loadable with ``weights_only=True``)
         """
         if self.cai_model is None:
             raise RuntimeError("Nothing to save: the CAI model is built on the first learn() (or pass cai_model=...)")
         optimizer = getattr(self.trainer, "optimizer", None)
+        if self.pending_round is not None and self.pending_round.result is None:
+            self._collect()  # a round in flight is saved with its result, which takes effect when it is due
         state = {
             "format": _STATE_FORMAT,
             "model_kwargs": self.cai_model.get_constructor_kwargs(),
@@ -376,7 +552,10 @@ class CAIModelTrainingCallback(BaseCallback):
                 "last_full_rescore_episodes": self.last_full_rescore_episodes,
                 "train_seconds": self.train_seconds,
                 "rescore_seconds": self.rescore_seconds,
+                "wait_seconds": self.wait_seconds,
+                "worker_cpu_seconds": self.worker_cpu_seconds,
             },
+            "pending_round": self.pending_round.to_state() if self.pending_round is not None else None,
             # JSON: the bit-generator states hold 128-bit integers, which weights_only loading does not accept.
             "rng_states": json.dumps({name: generator_state(rng) for name, rng in self._generators().items()}),
             "companions": {name: provide() for name, provide in self._state_providers.items()},
@@ -412,6 +591,10 @@ class CAIModelTrainingCallback(BaseCallback):
         self.last_full_rescore_episodes = int(counters["last_full_rescore_episodes"])
         self.train_seconds = float(counters["train_seconds"])
         self.rescore_seconds = float(counters["rescore_seconds"])
+        self.wait_seconds = float(counters.get("wait_seconds", 0.0))
+        self.worker_cpu_seconds = float(counters.get("worker_cpu_seconds", 0.0))
+        pending = state.get("pending_round")
+        self.pending_round = PendingRound.from_state(pending) if pending is not None else None
         self._episodes_at_last_check = self.n_episodes
         return self
 

@@ -183,6 +183,8 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
         "round_settings": {key: cai[key] for key in ROUND_KEYS},
         "rescore_newest_only": cai["rescore_newest_only"],
         "device": cai["device"],
+        "pipeline": cai["pipeline"],
+        "round_lag": cai["round_lag"],
     }
 
 

@@ -186,6 +186,10 @@ class CAISettings:
         everything, the paper) [CAIModelTrainingCallback]
     :param device: torch device of the CAI model, its trainer and scorer, independent of the agent's (``auto``: CUDA
         where available, else the CPU) [CAIModelTrainingCallback]
+    :param pipeline: run model rounds in a worker process while the agent goes on (``false``: the paper's
+        synchronous rounds) [CAIModelTrainingCallback]
+    :param round_lag: with ``pipeline``, finished episodes from a round's start to its taking effect, below
+        ``train_every`` [CAIModelTrainingCallback]
     """
 
     prioritization: str = setting("uniform", _one_of(*PRIORITIZATIONS))
@@ -224,6 +228,8 @@ class CAISettings:
     min_delta: float = setting(0.01, _at_least(0))
     rescore_newest_only: int | None = None
     device: str = "auto"
+    pipeline: bool = False
+    round_lag: int = setting(50, _at_least(0))
 
 
 @dataclass(frozen=True)
@@ -544,6 +550,11 @@ def validate_config(config: Config) -> None:
     newest = cai["rescore_newest_only"]
     if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
         raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
+    try:
+        if cai["pipeline"]:
+            check_round_lag(cai["round_lag"], cai["train_every"])
+    except ValueError as error:
+        raise ConfigError(f"Configuration value cai.round_lag={cai['round_lag']!r}: {error}") from None
     if cai["bonus"] is False and cai["extrinsic_scale"] != 1.0:
         raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")
 
@@ -596,6 +607,20 @@ def check_stop_at_success(stop_at_success: float | None, n_eval_episodes: int) -
     """
     if stop_at_success is not None and n_eval_episodes < 1:
         raise ValueError("eval.stop_at_success needs evaluations (eval.n_episodes > 0)")
+
+
+def check_round_lag(round_lag: int, train_every: int) -> None:
+    """A pipelined round takes effect before the next one starts: ``round_lag < train_every`` (the rule of
+    :class:`~sb3_cai.callbacks.CAIModelTrainingCallback` and of ``cai.round_lag`` / ``cai.train_every``); raise
+    ``ValueError``.
+
+    :param round_lag: finished episodes from a round's start to its taking effect
+    :param train_every: episodes between rounds
+    """
+    if round_lag >= train_every:
+        raise ValueError(
+            f"round_lag={round_lag} must be smaller than train_every={train_every} (one round in flight at a time)"
+        )
 
 
 def check_exploration_probabilities(eps: float, random_eps: float) -> None:

@@ -202,6 +202,18 @@ class CAIModelTrainer:
         """The generator of an early-stopped round's chunk pools (checkpoints save its state)."""
         return self._pool_rng
 
+    def replica_kwargs(self) -> dict[str, Any]:
+        """The arguments that build an equal trainer over a copy of the model (a pipelined round's worker does), without
+        the device and the seed: ``lr``, ``betas``, ``batch_size``, the resolved ``precision`` and ``fused``."""
+        group = self.optimizer.param_groups[0]
+        return {
+            "lr": float(group["lr"]),
+            "betas": tuple(float(beta) for beta in group["betas"]),
+            "batch_size": self.batch_size,
+            "precision": self.precision,
+            "fused": self.fused,
+        }
+
     def load_optimizer_state(self, state: dict[str, Any]) -> None:
         """
         Restore Adam's state (e.g. from a checkpoint) and keep this trainer's choice of the fused implementation: a
