@@ -25,7 +25,24 @@ import numpy as np
 from common import read_scalars
 
 EPISODES_TAG = "eval/train_episodes"
-ROUND_TAGS = ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches", "cai/model_unchanged", "cai/val_nll")
+CPU_TAG = "eval/process_cpu_seconds"
+ROUND_TAGS = (
+    "cai/train_seconds",
+    "cai/rescore_seconds",
+    "cai/n_batches",
+    "cai/model_unchanged",
+    "cai/val_nll",
+    "cai/wait_seconds",
+    "cai/worker_cpu_seconds",
+)
+
+
+def cpu_seconds_between(cpu: np.ndarray, start: float, end: float) -> float:
+    """CPU seconds a process spent between two wall times, from its cumulative ``eval/process_cpu_seconds`` (rows wall,
+    seconds), linear between evaluations; a resumed run starts its count again, so only increases are summed."""
+    times = np.concatenate(([start], cpu[(cpu[:, 0] > start) & (cpu[:, 0] < end), 0], [end]))
+    values = np.interp(times, cpu[:, 0], cpu[:, 1])
+    return float(np.clip(np.diff(values), 0.0, None).sum())
 
 
 def episodes_at(progress: np.ndarray, wall_time: float) -> float:
@@ -43,7 +60,7 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
     for run_dir in run_dirs:
         if not any((run_dir / "tb").glob("*")):
             raise FileNotFoundError(f"{run_dir} has no TensorBoard folder tb/*")
-    scalars = {run_dir.name: read_scalars(run_dir, (EPISODES_TAG, *ROUND_TAGS)) for run_dir in run_dirs}
+    scalars = {run_dir.name: read_scalars(run_dir, (EPISODES_TAG, CPU_TAG, *ROUND_TAGS)) for run_dir in run_dirs}
     for name, tags in scalars.items():
         if len(tags[EPISODES_TAG]) < 2:
             raise ValueError(f"{name}: needs at least two evaluations ({EPISODES_TAG}) to measure a rate")
@@ -62,6 +79,12 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
             "seconds_per_episode": (end - start) / episodes if episodes > 0 else float("inf"),
         }
         inside = {tag: rows[(rows[:, 0] >= start) & (rows[:, 0] <= end)] for tag, rows in tags.items() if tag in ROUND_TAGS}
+        if len(tags[CPU_TAG]) >= 2 and episodes > 0:
+            # The main process's CPU, plus a pipelined run's worker (the rounds that took effect in the window).
+            main_cpu = cpu_seconds_between(tags[CPU_TAG], start, end)
+            worker_cpu = float(inside["cai/worker_cpu_seconds"][:, 1].sum()) if len(tags["cai/worker_cpu_seconds"]) else 0.0
+            figures["cpu_seconds_per_episode"] = (main_cpu + worker_cpu) / episodes
+            figures["worker_cpu_seconds_per_episode"] = worker_cpu / episodes
         if len(tags["cai/train_seconds"]):
             figures["rounds"] = float(len(inside["cai/train_seconds"]))
             figures["model_seconds_per_episode"] = inside["cai/train_seconds"][:, 1].sum() / episodes
@@ -69,6 +92,8 @@ def compare(run_dirs: list[Path]) -> dict[str, Any]:
             figures["minibatches"] = float(inside["cai/n_batches"][:, 1].sum())
             if len(tags["cai/model_unchanged"]):
                 figures["unchanged_rounds"] = float(inside["cai/model_unchanged"][:, 1].sum())
+            if len(tags["cai/wait_seconds"]):
+                figures["wait_seconds_per_episode"] = inside["cai/wait_seconds"][:, 1].sum() / episodes
             if len(inside["cai/val_nll"]):
                 figures["median_val_nll"] = float(np.median(inside["cai/val_nll"][:, 1]))
                 figures["worst_val_nll"] = float(inside["cai/val_nll"][:, 1].max())
@@ -84,9 +109,10 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [
         f"common window: {result['seconds']:.0f} s",
         "",
-        "| run | episodes in the window | s per episode | ratio | model s / episode | rescoring s / episode | rounds "
-        "(minibatches, unchanged with restore_best) | held-out NLL of the kept model: median / worst |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | episodes in the window | s per episode | ratio | CPU s per episode (worker) | model s / episode | "
+        "rescoring s / episode | waited for the worker s / episode | rounds (minibatches, unchanged with "
+        "restore_best) | held-out NLL of the kept model: median / worst |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, f in result["runs"].items():
         cai = "rounds" in f
@@ -95,9 +121,14 @@ def format_table(result: dict[str, Any]) -> str:
         unchanged = f", {f['unchanged_rounds']:.0f}" if "unchanged_rounds" in f else ""
         rounds = f"{f['rounds']:.0f} ({f['minibatches']:,.0f}{unchanged})" if cai else "–"
         val = f"{f['median_val_nll']:.2f} / {f['worst_val_nll']:.2f}" if "median_val_nll" in f else "–"
+        cpu = "–"
+        if "cpu_seconds_per_episode" in f:
+            worker = f" ({f['worker_cpu_seconds_per_episode']:.3f})" if f["worker_cpu_seconds_per_episode"] > 0 else ""
+            cpu = f"{f['cpu_seconds_per_episode']:.3f}{worker}"
+        wait = f"{f['wait_seconds_per_episode']:.3f}" if "wait_seconds_per_episode" in f else "–"
         lines.append(
             f"| {name} | {f['first_episode']:,.0f}–{f['last_episode']:,.0f} | {f['seconds_per_episode']:.3f} | "
-            f"{f['ratio']:.2f}× | {model} | {rescore} | {rounds} | {val} |"
+            f"{f['ratio']:.2f}× | {cpu} | {model} | {rescore} | {wait} | {rounds} | {val} |"
         )
     return "\n".join(lines)
 

@@ -229,7 +229,7 @@ class CAISettings:
     rescore_newest_only: int | None = None
     device: str = "auto"
     pipeline: bool = False
-    round_lag: int = setting(50, _at_least(0))
+    round_lag: int = setting(90, _at_least(0))
 
 
 @dataclass(frozen=True)

@@ -212,6 +212,8 @@ class EpisodeEvalCallback(BaseCallback):
         self.logger.record("eval/success_rate", success_rate)
         self.logger.record("eval/mean_reward", mean_return)
         self.logger.record("eval/train_episodes", self.episodes_done)
+        # CPU seconds of this process so far (a benchmark's CPU per episode; a pipelined round's worker logs its own).
+        self.logger.record("eval/process_cpu_seconds", time.process_time())
         self._record_action_saturation()
         self.logger.dump(self.num_timesteps)
         if self.verbose:

@@ -168,7 +168,7 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
 
 
 #: ``cai`` keys added to sb3-cai after the runs of tests/data/preset_runs were saved, with their defaults.
-ADDED_SINCE_THE_RUNS = {"device": "auto"}
+ADDED_SINCE_THE_RUNS = {"device": "auto", "pipeline": False, "round_lag": 90}
 
 
 def model_round_settings(config: dict[str, Any]) -> tuple[Any, ...]:

@@ -145,10 +145,24 @@ def test_weights_cached_computes_the_batched_query_weights_once() -> None:
             assert batched._layers is layers
             second = batched(obs, actions)
             assert batched._layers is layers
-        assert batched._layers is None  # dropped with the outermost context
-    for got in (first, second):
+        assert batched._layers is layers  # kept for the next context while the weights are the same
+        with batched.weights_cached():
+            third = batched(obs, actions)
+            assert batched._layers is layers
+        # Any in-place change of a parameter (an optimizer step, load_state_dict) makes it compute them again.
+        state = {key: value.clone() for key, value in model.state_dict().items()}
+        next(model.parameters()).mul_(1.5)
+        with batched.weights_cached():
+            changed = batched(obs, actions)
+            assert batched._layers is not layers
+        model.load_state_dict(state)
+        with batched.weights_cached():
+            restored = batched(obs, actions)
+    assert not th.equal(changed[0], expected[0])
+    for got in (first, second, third, restored):
         for a, b in zip(got, expected, strict=True):
             assert th.equal(a, b)
+    batched._layers = None
     with batched.weights_cached():  # with autograd on, nothing is cached (the graph must reach the parameters)
         mean, _ = batched(obs, actions)
         assert batched._layers is None

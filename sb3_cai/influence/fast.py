@@ -60,7 +60,8 @@ class BatchedForward:
       several times faster than its ``tanh`` on AVX2 CPUs; docs/performance.md).
     - Both heads in one ``(rows × H) @ (H × 2D)`` product instead of two skinny ones.
     - Inside :meth:`weights_cached` (without autograd) these derived weights, and each spectrally normalised weight,
-      are computed once instead of at every call.
+      are computed once instead of at every call; the derived weights are kept for later contexts until a parameter
+      or buffer changes (its version counter or storage).
     - The hidden activations can go to reusable buffers (:meth:`new_workspace`, or :meth:`call_pooled`'s pool of
       them): fresh multi-MiB outputs per call can cost up to thousands of page faults each (docs/performance.md).
 
@@ -74,11 +75,15 @@ class BatchedForward:
         if not isinstance(model, CAIModel):
             raise TypeError(f"BatchedForward needs a CAIModel, got {type(model).__name__}")
         self.model = model
+        # The model's structure is fixed once built: its tensors are listed once (walking the modules costs more
+        # than a one-state forward pass).
+        self._tensors = [*model.parameters(), *model.buffers()]
         self._init_scratch()
 
     def _init_scratch(self) -> None:
         self._cache_depth = 0
-        self._layers: list[tuple[th.Tensor, ...]] | None = None
+        # The derived weights and the parameter versions they were computed from.
+        self._layers: tuple[tuple[int, ...], list[tuple[th.Tensor, ...]]] | None = None
         # One buffer pair per thread at work, reused from call to call.
         self._workspaces: queue.SimpleQueue[tuple[th.Tensor, th.Tensor]] = queue.SimpleQueue()
 
@@ -87,6 +92,7 @@ class BatchedForward:
 
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
+        self._tensors = [*self.model.parameters(), *self.model.buffers()]
         self._init_scratch()
 
     def __call__(
@@ -194,7 +200,7 @@ class BatchedForward:
         """
         Compute the weights derived from the parameters once instead of at every call: each spectrally normalised
         weight (``torch.nn.utils.parametrize.cached``) and, without autograd, the split, rescaled and stacked weights.
-        Contexts may be nested; the cache is dropped when the outermost exits.
+        Contexts may be nested. The derived weights outlive the context until the model's tensors change.
         """
         with parametrize.cached():
             self._cache_depth += 1
@@ -202,8 +208,6 @@ class BatchedForward:
                 yield
             finally:
                 self._cache_depth -= 1
-                if self._cache_depth == 0:
-                    self._layers = None
 
     def _hidden_linears(self) -> list[nn.Linear]:
         layers = [layer for layer in self.model.hidden if isinstance(layer, nn.Linear)]
@@ -222,13 +226,24 @@ class BatchedForward:
             raise TypeError(f"workspace must have the inputs' dtype {obs.dtype} and device {obs.device}")
         return workspace[0], workspace[1]
 
+    def _parameter_versions(self) -> tuple[int, ...]:
+        """The version counters of the model's parameters and buffers: every in-place change (an optimizer step,
+        ``load_state_dict``) raises one, so equal versions mean equal weights."""
+        return tuple((tensor.data_ptr(), tensor._version) for tensor in self._tensors)
+
     def _cached_layers(self) -> list[tuple[th.Tensor, ...]]:
-        """:meth:`_layers_now`, computed once per :meth:`weights_cached` context when autograd is off."""
+        """:meth:`_layers_now`, computed once per :meth:`weights_cached` context when autograd is off, and kept for
+        later contexts until the parameters change (an active action scores one state per call: recomputing the
+        derived weights each time would cost more than the forward pass)."""
         if self._cache_depth == 0 or th.is_grad_enabled():
             return self._layers_now()
-        layers = self._layers
-        if layers is None:  # several scoring threads may get here at once: each computes the same weights
-            layers = self._layers = self._layers_now()
+        versions = self._parameter_versions()
+        cached = self._layers
+        if cached is not None and cached[0] == versions:
+            return cached[1]
+        # Several scoring threads may get here at once: each computes the same weights.
+        layers = self._layers_now()
+        self._layers = (versions, layers)
         return layers
 
     def _layers_now(self) -> list[tuple[th.Tensor, ...]]:

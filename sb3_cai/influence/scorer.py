@@ -126,6 +126,7 @@ class CAIScorer:
         self._range = self.action_space.high.astype(np.float64) - self._low
         # The fast query of a CAIModel; it also keeps the activation buffers that the chunks reuse on the CPU.
         self._batched = BatchedForward(model) if isinstance(model, CAIModel) else None
+        self._submodules = list(model.modules())  # the model's structure is fixed: walked once
 
     @property
     def model(self) -> nn.Module:
@@ -247,7 +248,7 @@ class CAIScorer:
                 return result.cpu().numpy()
 
         weights_cached = self._batched.weights_cached() if self._batched is not None else parametrize.cached()
-        with module_mode(self.model, False), weights_cached:
+        with module_mode(self.model, False, self._submodules), weights_cached:
             fill_chunks(out, bounds, inputs, evaluate, n_threads=min(self.n_threads, len(bounds)))
         return out
 

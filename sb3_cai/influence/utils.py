@@ -9,15 +9,20 @@ from torch import nn
 
 
 @contextmanager
-def module_mode(module: nn.Module, training: bool) -> Iterator[None]:
+def module_mode(module: nn.Module, training: bool, submodules: list[nn.Module] | None = None) -> Iterator[None]:
     """
     Put ``module`` (all submodules) in training or eval mode, and afterwards restore each submodule's own previous
     mode, even on error. Scoring must use BatchNorm's running statistics, but the caller's mode must survive it.
 
     :param module: The module.
     :param training: ``True`` for training mode, ``False`` for eval mode.
+    :param submodules: ``list(module.modules())`` when the caller keeps it (walking the tree is a real cost per call
+        for a tiny batch); ``None``: walked here
     """
-    modes = [(m, m.training) for m in module.modules()]
+    modes = [(m, m.training) for m in (module.modules() if submodules is None else submodules)]
+    if all(was_training == training for _, was_training in modes):
+        yield  # already so: module.train() walks every submodule, a real cost for a tiny batch (an active action)
+        return
     module.train(training)
     try:
         yield

@@ -1,0 +1,110 @@
+"""What an active action costs next to the env step it replaces the policy's action in.
+
+Active exploration (``cai.active``) scores K = 32 candidate actions for the current state of every env at each step
+where it acts (with probability ε = 0.3): one tiny batch through the forward model. This prints, side by side in one
+process (medians of ``--repeats`` calls, torch on one thread):
+
+- ``env_step``: one ``step()`` of the env (FetchPickAndPlace-v4 by default: 20 MuJoCo substeps);
+- ``active_decision``: :meth:`~sb3_cai.callbacks.ActiveExplorationCallback.select_active` for ``n_envs`` states
+  (candidates drawn, scored, argmax), with the paper's model (4 × 256 tanh, input BatchNorm);
+- their ratio, and the expected share of a step, ``ε · active_decision / env_step``.
+
+Usage::
+
+    python benchmarks/bench_active_exploration.py                    # FetchPickAndPlace-v4, n_envs 1 and 4
+    python benchmarks/bench_active_exploration.py --json results/performance/active_exploration.json
+    python benchmarks/bench_active_exploration.py --smoke            # a few calls (used by the tests)
+"""
+
+import argparse
+import json
+import platform
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_cai.callbacks import ActiveExplorationCallback
+from sb3_cai.influence.model import CAIModel
+from sb3_cai.influence.scorer import CAIScorer
+from sb3_cai.training import ensure_env_registered
+
+
+def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 20) -> float:
+    """Median wall clock of ``fn()`` over ``repeats`` calls, after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = np.empty(repeats)
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - start
+    return float(np.median(times))
+
+
+def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float) -> dict[str, Any]:
+    """The figures for one env (see the module docstring)."""
+    env = gym.make(ensure_env_registered(env_id))
+    obs, _ = env.reset(seed=0)
+
+    def step() -> None:
+        nonlocal obs
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            obs, _ = env.reset()
+
+    env_step = median_seconds(step, repeats)
+    obs_space, action_space = env.observation_space, env.action_space
+    assert isinstance(obs_space, spaces.Dict) and isinstance(action_space, spaces.Box)
+    obs_dim = int(np.prod(obs_space["observation"].shape))  # type: ignore[arg-type]
+    action_dim = int(np.prod(action_space.shape))
+    target_dim = int(np.prod(obs_space["achieved_goal"].shape))  # type: ignore[arg-type]
+    th.manual_seed(0)
+    model = CAIModel(obs_dim, action_dim, target_dim, target_scale=50.0)
+    scorer = CAIScorer(model, spaces.Box(-1.0, 1.0, (action_dim,), np.float32), seed=0)
+    callback = ActiveExplorationCallback(eps=eps, seed=0)
+    rng = np.random.default_rng(0)
+    decisions: dict[str, dict[str, float]] = {}
+    for n_envs in n_envs_list:
+        states = rng.normal(size=(n_envs, obs_dim)).astype(np.float32)
+        seconds = median_seconds(lambda states=states: callback.select_active(scorer, states), repeats)
+        decisions[str(n_envs)] = {
+            "active_decision_s": seconds,
+            "ratio_to_env_step": seconds / (env_step * n_envs),
+            "expected_share_of_step": eps * seconds / (env_step * n_envs + eps * seconds),
+        }
+    return {"env": env_id, "eps": eps, "env_step_s": env_step, "n_envs": decisions}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="FetchPickAndPlace-v4")
+    parser.add_argument("--n-envs", nargs="+", type=int, default=[1, 4])
+    parser.add_argument("--repeats", type=int, default=2_000)
+    parser.add_argument("--eps", type=float, default=0.3, help="share of steps with an active action")
+    parser.add_argument("--json", default=None, help="write the figures here")
+    parser.add_argument("--smoke", action="store_true", help="a few calls on 1D-Slide")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    if args.smoke:
+        args.env, args.repeats = "OneDSlide-v0", 20
+    result = measure(args.env, args.n_envs, args.repeats, args.eps)
+    result["machine"] = {"processor": platform.processor() or platform.machine(), "torch": th.__version__}
+    print(f"{result['env']}: env step {result['env_step_s'] * 1e6:.0f} µs (median of {args.repeats})")
+    for n_envs, figures in result["n_envs"].items():
+        print(
+            f"  n_envs {n_envs}: active decision {figures['active_decision_s'] * 1e6:.0f} µs = "
+            f"{figures['ratio_to_env_step']:.2f} × the env steps; at ε = {args.eps} "
+            f"{100 * figures['expected_share_of_step']:.1f} % of a step"
+        )
+    if args.json:
+        with open(args.json, "w") as file:
+            json.dump(result, file, indent=1)
+
+
+if __name__ == "__main__":
+    main()
