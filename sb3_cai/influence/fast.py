@@ -83,7 +83,7 @@ class BatchedForward:
     def _init_scratch(self) -> None:
         self._cache_depth = 0
         # The derived weights and the parameter versions they were computed from.
-        self._layers: tuple[tuple[int, ...], list[tuple[th.Tensor, ...]]] | None = None
+        self._layers: tuple[tuple[tuple[int, int], ...], list[tuple[th.Tensor, ...]]] | None = None
         # One buffer pair per thread at work, reused from call to call.
         self._workspaces: queue.SimpleQueue[tuple[th.Tensor, th.Tensor]] = queue.SimpleQueue()
 
@@ -226,7 +226,7 @@ class BatchedForward:
             raise TypeError(f"workspace must have the inputs' dtype {obs.dtype} and device {obs.device}")
         return workspace[0], workspace[1]
 
-    def _parameter_versions(self) -> tuple[int, ...]:
+    def _parameter_versions(self) -> tuple[tuple[int, int], ...]:
         """The version counters of the model's parameters and buffers: every in-place change (an optimizer step,
         ``load_state_dict``) raises one, so equal versions mean equal weights."""
         return tuple((tensor.data_ptr(), tensor._version) for tensor in self._tensors)
