@@ -16,6 +16,7 @@ preset                        prioritization  bonus  active  notes
 ``cai-prio-active``           rank            no     yes
 ``cai-all``                   rank            yes    yes
 ``cai-all-es``                rank            yes    yes     ``cai-all``, rounds stopped early
+``cai-all-es-pipe``           rank            yes    yes     ``cai-all-es``, rounds in a worker process
 ``cai-intrinsic``             uniform         yes    no      no HER, bonus-only reward
 ============================  ==============  =====  ======  =====================================
 
@@ -74,6 +75,12 @@ PRESETS: dict[str, Config] = {
     "cai-all": {"cai": {"prioritization": "rank", "bonus": True, "active": True}, "agent": {"random_eps": 0.0}},
     "cai-all-es": {
         "cai": {"prioritization": "rank", "bonus": True, "active": True, **EARLY_STOPPED_MODEL_TRAINING},
+        "agent": {"random_eps": 0.0},
+    },
+    # The same rounds in a worker process while the agent goes on (cai.pipeline; they take effect cai.round_lag
+    # episodes after they start).
+    "cai-all-es-pipe": {
+        "cai": {"prioritization": "rank", "bonus": True, "active": True, **EARLY_STOPPED_MODEL_TRAINING, "pipeline": True},
         "agent": {"random_eps": 0.0},
     },
     # Bonus-only reward in [0, λ·max_score]: the cap at 0 that protects the sparse task reward would zero it, so it is lifted.

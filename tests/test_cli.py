@@ -163,6 +163,7 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
     "cai-prio-active": ("rank", False, True, 0.0, True),
     "cai-all": ("rank", True, True, 0.0, True),
     "cai-all-es": ("rank", True, True, 0.0, True),
+    "cai-all-es-pipe": ("rank", True, True, 0.0, True),
     "cai-intrinsic": ("uniform", True, False, 0.3, False),
 }
 

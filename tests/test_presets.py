@@ -26,6 +26,7 @@ EXPECTED_PRESETS = {
     "cai-prio-active",
     "cai-all",
     "cai-all-es",
+    "cai-all-es-pipe",
     "cai-intrinsic",
 }
 FETCH_ENVS = ["FetchPush-v4", "FetchPickAndPlace-v4", "FetchRotTable-v0", "FetchRotTableDense-v0"]
