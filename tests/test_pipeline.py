@@ -219,7 +219,7 @@ def test_worker_reports_a_failed_round_and_a_dead_worker() -> None:
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
 def test_pipelined_rounds_on_cuda_match_the_synchronous_ones_on_cuda(tmp_path: Path) -> None:
     """With a GPU the worker trains and rescores on it (``cai.device=cuda``); lag 0 is still the synchronous run
-    (the same device, the same kernels), and the run's model ends on the GPU."""
+    (the same device, the same kernels)."""
     cuda = ["agent.device=cpu", "cai.device=cuda"]
     synchronous = _run(tmp_path, "sync", 20, *cuda)
     pipelined = _run(tmp_path, "lag0", 20, *PIPELINE, "cai.round_lag=0", *cuda)
