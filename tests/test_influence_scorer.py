@@ -171,9 +171,10 @@ def test_chunk_threads_match_one_thread(n_threads: int) -> None:
 
 def test_activation_buffers_are_pooled_and_reused() -> None:
     model = trained_like_model()
-    obs = np.random.default_rng(4).normal(size=(50, 25))
+    # Chunks of 40 × 32 rows: above the size up to which fresh buffers are used (an active action's batch).
+    obs = np.random.default_rng(4).normal(size=(120, 25))
     space = spaces.Box(-1, 1, (4,))
-    scorer = CAIScorer(model, space, seed=5, chunk_size=4, n_threads=2)
+    scorer = CAIScorer(model, space, seed=5, chunk_size=40, n_threads=2)
     workspace_size = BatchedForward(model).workspace_size
 
     def pooled(scorer: CAIScorer = scorer) -> list[tuple[th.Tensor, th.Tensor]]:
@@ -185,17 +186,17 @@ def test_activation_buffers_are_pooled_and_reused() -> None:
             pool.put(item)
         return items
 
-    candidates = scorer.sample_actions(50)
+    candidates = scorer.sample_actions(120)
     first = scorer.action_scores(obs, candidates)
     buffers = pooled()
-    assert 1 <= len(buffers) <= 2  # at most one per thread at work, each sized for a full chunk of 4 × 32 rows
-    assert all(b.numel() == workspace_size(4 * 32) for pair in buffers for b in pair)
+    assert 1 <= len(buffers) <= 2  # at most one per thread at work, each sized for a full chunk of 40 × 32 rows
+    assert all(b.numel() == workspace_size(40 * 32) for pair in buffers for b in pair)
     pointers = {pair[0].data_ptr() for pair in buffers}
     np.testing.assert_array_equal(scorer.action_scores(obs, candidates), first)  # used buffers: same results
     # The second call reused them (a second pair appears only if both workers ran at once where the first call's had not).
     after = {pair[0].data_ptr() for pair in pooled()}
     assert pointers <= after and len(after) <= 2
-    serial = CAIScorer(model, space, seed=5, chunk_size=4, n_threads=1)  # one thread at work: exactly one pair, reused
+    serial = CAIScorer(model, space, seed=5, chunk_size=40, n_threads=1)  # one thread at work: exactly one pair, reused
     serial(obs)
     (pair,) = pooled(serial)
     serial(obs)
@@ -210,20 +211,20 @@ def test_activation_buffers_are_pooled_and_reused() -> None:
     np.testing.assert_array_equal(clone.action_scores(obs, candidates), first)
     np.testing.assert_array_equal(clone.sample_actions(3), copy.deepcopy(scorer).sample_actions(3))
     picklable = CAIModel(25, 4, 3, hidden_sizes=(8,), spectral_norm_variance=False).eval()
-    pickled = CAIScorer(picklable, space, seed=2, chunk_size=4)
+    pickled = CAIScorer(picklable, space, seed=2, chunk_size=40)
     reference = pickled(obs)
     assert pooled(pickled)
     unpickled = pickle.loads(pickle.dumps(pickled))
     assert not pooled(unpickled) and unpickled._batched.model is unpickled.model
     np.testing.assert_array_equal(unpickled(obs), pickled(obs))
-    fresh = pickle.loads(pickle.dumps(CAIScorer(picklable, space, seed=2, chunk_size=4)))
+    fresh = pickle.loads(pickle.dumps(CAIScorer(picklable, space, seed=2, chunk_size=40)))
     np.testing.assert_array_equal(fresh(obs), reference)
     plain = CAIScorer(LinearGaussian(1.0, 0.5), BOX1, seed=2)
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(plain))(np.zeros((5, 1))), plain(np.zeros((5, 1))))
     # More candidates per state than the buffers were sized for: they are replaced by larger ones.
-    contributions = scorer.action_scores(obs[:4], np.random.default_rng(0).uniform(-1, 1, (4, 40, 4)))
-    assert contributions.shape == (4, 40)
-    assert max(pair[0].numel() for pair in pooled()) == workspace_size(4 * 40)
+    contributions = scorer.action_scores(obs[:40], np.random.default_rng(0).uniform(-1, 1, (40, 40, 4)))
+    assert contributions.shape == (40, 40)
+    assert max(pair[0].numel() for pair in pooled()) == workspace_size(40 * 40)
 
 
 def test_chunk_threads_auto_choice_and_errors() -> None:

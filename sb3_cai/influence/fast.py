@@ -323,17 +323,19 @@ def mixture_bounds_no_grad(
     share = mean.new_ones(shape) if want_lower else mean.new_empty(0)  # Π_d v_kd / (v_kd + v_md), no log
     sq = mean.new_empty(shape)
     var_sum = mean.new_empty(shape) if want_lower else mean.new_empty(0)
+    # Component k along dim 2, component m along dim 3 of the (D, N, K, K) views (made once: for one state's K
+    # candidates the per-dimension views would cost more than the arithmetic).
+    mu_k, mu_m, v_k, v_m = mean_d.unsqueeze(3), mean_d.unsqueeze(2), var_d.unsqueeze(3), var_d.unsqueeze(2)
     for d in range(n_dims):  # D is the (small) target size, never N or K
-        mu, v = mean_d[d], var_d[d]
-        th.sub(mu.unsqueeze(2), mu.unsqueeze(1), out=sq)
+        th.sub(mu_k[d], mu_m[d], out=sq)
         sq.mul_(sq)
         if want_lower:
-            th.add(v.unsqueeze(2), v.unsqueeze(1), out=var_sum)
+            th.add(v_k[d], v_m[d], out=var_sum)
             quad.addcdiv_(sq, var_sum)
-            share.mul_(v.unsqueeze(2)).div_(var_sum)
+            share.mul_(v_k[d]).div_(var_sum)
         if want_upper:
             # (v_k + (μ_k − μ_m)²) / v_m, exactly 1 for identical components
-            ratio_sum.addcdiv_(sq.add_(v.unsqueeze(2)), v.unsqueeze(1))
+            ratio_sum.addcdiv_(sq.add_(v_k[d]), v_m[d])
     log_k = math.log(n_comp)
     upper = mean.new_empty(0)
     if want_upper:

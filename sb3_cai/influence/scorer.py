@@ -19,6 +19,9 @@ from sb3_cai.influence.utils import module_mode
 # chunks (docs/performance.md); a GPU wants large batches. Either way the memory stays bounded (tens of MiB).
 AUTO_CHUNK_ROWS = {"cpu": 2_048, "cuda": 262_144}
 _DEFAULT_CHUNK_ROWS = 2_048
+# Up to this many rows (an active action's K candidates for a few envs) fresh layer outputs are small enough to
+# allocate per call; the buffer pool only pays off for multi-MiB chunks.
+_FRESH_BUFFER_ROWS = 1_024
 
 
 def _check_box(action_space: spaces.Space) -> spaces.Box:
@@ -249,7 +252,10 @@ class CAIScorer:
 
         weights_cached = self._batched.weights_cached() if self._batched is not None else parametrize.cached()
         with module_mode(self.model, False, self._submodules), weights_cached:
-            fill_chunks(out, bounds, inputs, evaluate, n_threads=min(self.n_threads, len(bounds)))
+            if len(bounds) == 1:  # one chunk (an active action): no thread hand-off
+                out[:] = evaluate(*inputs(0, n_states))
+            else:
+                fill_chunks(out, bounds, inputs, evaluate, n_threads=min(self.n_threads, len(bounds)))
         return out
 
     def _forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -264,7 +270,7 @@ class CAIScorer:
                     f"got {tuple(mean.shape)} and {tuple(var.shape)}"
                 )
             return mean.reshape(n_states, n_actions, -1), var.reshape(n_states, n_actions, -1)
-        if self.device.type != "cpu":
+        if self.device.type != "cpu" or n_states * n_actions <= _FRESH_BUFFER_ROWS:
             return self._batched(obs, actions)
         # On the CPU fresh multi-MiB layer outputs per chunk can cost thousands of page faults: reuse buffers.
         return self._batched.call_pooled(obs, actions, min_rows=self.chunk_size * self.n_actions)
@@ -278,8 +284,10 @@ class CAIScorer:
                 f"model must return mean and var of shape (N={n_states}, K={n_actions}, D) each, "
                 f"got {tuple(mean.shape)} and {tuple(var.shape)}"
             )
-        if not bool(th.isfinite(mean).all()):
-            raise ValueError("model returned a non-finite mean (NaN or inf)")
-        if not bool(th.isfinite(var).all()) or not bool((var > 0).all()):
+        # One reduction and one host sync for the three checks (they cost more than the forward of one state's K
+        # actions otherwise); the message then says which failed.
+        if not bool(th.isfinite(mean).all() & th.isfinite(var).all() & (var > 0).all()):
+            if not bool(th.isfinite(mean).all()):
+                raise ValueError("model returned a non-finite mean (NaN or inf)")
             raise ValueError("model returned a non-finite or non-positive variance")
         return mean, var
