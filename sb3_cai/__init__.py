@@ -16,6 +16,13 @@ _PUBLIC_NAMES = {
     "ActiveExplorationCallback": "sb3_cai.callbacks",
     "CAIDiagnosticsCallback": "sb3_cai.callbacks",
     "RegularizedDDPG": "sb3_cai.ddpg",
+    "HookedTD3": "sb3_cai.ddpg",
+    "PrioritizedHerReplayBuffer": "sb3_cai.per",
+    "PrioritizedReplayMixin": "sb3_cai.per",
+    "PrioritizedDDPG": "sb3_cai.per",
+    "PrioritizedTD3": "sb3_cai.per",
+    "PrioritizedSAC": "sb3_cai.per",
+    "EnergyHerReplayBuffer": "sb3_cai.ebp",
 }
 
 __all__ = ["__version__", *sorted(_PUBLIC_NAMES)]

@@ -29,12 +29,14 @@ ROUND_KEYS = (
 class RunComponents:
     """What a run is made of, as plain data.
 
-    :param algo: ``ddpg``, ``td3``, ``sac``, ``tqc``, or ``regularized_ddpg`` (:class:`~sb3_cai.ddpg.RegularizedDDPG`)
+    :param algo: ``ddpg``, ``td3``, ``sac``, ``tqc``, ``regularized_ddpg`` (:class:`~sb3_cai.ddpg.RegularizedDDPG`),
+        or with PER ``per_ddpg``, ``per_td3``, ``per_sac`` (:data:`sb3_cai.per.PER_ALGORITHMS`)
     :param agent_kwargs: keyword arguments of the algorithm other than policy, env, replay buffer and action noise
     :param action_noise_sigma: standard deviation of Gaussian action noise (``None``: the algorithm has none)
     :param cai_buffer: the replay buffer is :class:`~sb3_cai.buffers.CAIHerReplayBuffer` (else SB3's
         ``HerReplayBuffer``)
     :param buffer_kwargs: keyword arguments of the replay buffer
+    :param buffer: the replay buffer's class name (one of :data:`BUFFER_CLASSES`)
     :param bonus_kwargs: of :class:`~sb3_cai.wrappers.CAIBonusWrapper` (``None``: no bonus)
     :param training_kwargs: of :class:`~sb3_cai.callbacks.CAIModelTrainingCallback` (``None``: no CAI model)
     :param exploration_kwargs: of :class:`~sb3_cai.callbacks.ActiveExplorationCallback` (``None``: none)
@@ -48,6 +50,17 @@ class RunComponents:
     bonus_kwargs: dict[str, float] | None
     training_kwargs: dict[str, Any] | None
     exploration_kwargs: dict[str, Any] | None
+    buffer: str = "HerReplayBuffer"
+
+
+#: The replay buffer of each ``replay.prioritization`` (``none``: SB3's, or CAI's when the CAI model is used); all but
+#: SB3's are exported by :mod:`sb3_cai`.
+BUFFER_CLASSES = {
+    "her": "HerReplayBuffer",
+    "cai": "CAIHerReplayBuffer",
+    "per": "PrioritizedHerReplayBuffer",
+    "ebp": "EnergyHerReplayBuffer",
+}
 
 
 def run_components(config: Config, horizon: int) -> RunComponents:
@@ -63,6 +76,7 @@ def run_components(config: Config, horizon: int) -> RunComponents:
     }
     if uses_cai_model(config):
         buffer_kwargs.update(prioritization=config["cai"]["prioritization"], alpha=config["cai"]["alpha"])
+    buffer_kwargs.update(replay_buffer_kwargs(config))
     agent_kwargs: dict[str, Any] = {
         "learning_rate": agent["learning_rate"],
         "buffer_size": agent["buffer_size"],
@@ -88,15 +102,54 @@ def run_components(config: Config, horizon: int) -> RunComponents:
         bonus_kwargs=bonus_wrapper_kwargs(config),
         training_kwargs=training_callback_kwargs(config) if uses_cai_model(config) else None,
         exploration_kwargs=exploration_callback_kwargs(config),
+        buffer=BUFFER_CLASSES[buffer_kind(config)],
     )
 
 
-def agent_algo(config: Config) -> str:
-    """The algorithm that trains a run: ``config["algo"]``, or ``regularized_ddpg`` for DDPG with the paper's
-    regularisers (:class:`~sb3_cai.ddpg.RegularizedDDPG`).
+def buffer_kind(config: Config) -> str:
+    """Which replay buffer a run uses: ``per`` or ``ebp`` (``replay.prioritization``), ``cai`` (the CAI model is used)
+    or ``her`` (SB3's ``HerReplayBuffer``).
 
     :param config: A full configuration.
     """
+    mode = config["replay"]["prioritization"]
+    if mode != "none":
+        return str(mode)
+    return "cai" if uses_cai_model(config) else "her"
+
+
+def replay_buffer_kwargs(config: Config) -> dict[str, Any]:
+    """The keyword arguments of the PER or EBP buffer that come from the ``replay`` section (empty for the others).
+
+    :param config: A full configuration.
+    """
+    replay, mode = config["replay"], config["replay"]["prioritization"]
+    if mode == "per":
+        return {
+            "alpha": replay["per_alpha"],
+            "beta": replay["per_beta"],
+            "beta_episodes": replay["per_beta_episodes"],
+            "eps": replay["per_eps"],
+        }
+    if mode == "ebp":
+        return {
+            "clip_energy": replay["ebp_clip"],
+            "delta_t": replay["ebp_delta_t"],
+            "g": replay["ebp_g"],
+            "mass": replay["ebp_mass"],
+        }
+    return {}
+
+
+def agent_algo(config: Config) -> str:
+    """The algorithm that trains a run: ``config["algo"]``, ``regularized_ddpg`` for DDPG with the paper's
+    regularisers (:class:`~sb3_cai.ddpg.RegularizedDDPG`), or ``per_<algo>`` with PER (the algorithm hands the TD
+    errors to the buffer and weights its critic loss, :mod:`sb3_cai.per`; ``per_ddpg`` takes the regularisers).
+
+    :param config: A full configuration.
+    """
+    if config["replay"]["prioritization"] == "per":
+        return f"per_{config['algo']}"
     return "regularized_ddpg" if uses_regularized_ddpg(config) else config["algo"]
 
 

@@ -37,6 +37,11 @@ ACTIVATIONS = ("elu", "gelu", "leaky_relu", "relu", "silu", "tanh")
 #: Episode prioritizations of :class:`~sb3_cai.buffers.CAIHerReplayBuffer` (``uniform``: upstream's sampling).
 PRIORITIZATIONS = ("rank", "proportional", "uniform")
 
+#: Replay prioritizations of the agent's HER buffer other than CAI's (``none``: SB3's uniform sampling or the CAI
+#: buffer's): ``per``, prioritized experience replay (:class:`~sb3_cai.per.PrioritizedHerReplayBuffer`), ``ebp``,
+#: energy-based episode prioritization (:class:`~sb3_cai.ebp.EnergyHerReplayBuffer`).
+REPLAY_PRIORITIZATIONS = ("none", "per", "ebp")
+
 #: The paper's model-training schedule (spec §3): ``(first_episode, n_minibatches, recent_fraction)`` per phase;
 #: training stops at :attr:`CAISettings.schedule_end`.
 PAPER_SCHEDULE: tuple[tuple[int, int, float], ...] = (
@@ -81,6 +86,12 @@ _success_rate = Rule(
 )
 _probability = Rule(lambda v: 0 <= v <= 1, "in [0, 1]")
 _unit_open_low = Rule(lambda v: 0 < v <= 1, "in (0, 1]")
+
+
+_positive_number = Rule(
+    lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
+    "null or a finite number > 0",
+)
 
 
 def _one_of(*choices: str, ignore_case: bool = False) -> Rule:
@@ -233,6 +244,37 @@ class CAISettings:
 
 
 @dataclass(frozen=True)
+class ReplaySettings:
+    """``replay``: the paper's replay baselines, prioritized experience replay (PER, Schaul et al. 2016) and
+    energy-based prioritization (EBP, Zhao & Tresp 2018) of the HER buffer (supplementary Tables S3 and S5). Each key
+    is a parameter of the component named in brackets, whose signature takes its default from here.
+
+    :param prioritization: ``none``, ``per`` or ``ebp`` (one of :data:`REPLAY_PRIORITIZATIONS`); ``per`` and ``ebp``
+        replace the CAI components (``cai.prioritization: uniform``, no bonus, no active exploration)
+    :param per_alpha: priority exponent α of ``p = (|δ| + ε)^α`` [PrioritizedHerReplayBuffer ``alpha``]
+    :param per_beta: importance-sampling exponent β at the start [PrioritizedHerReplayBuffer ``beta``]
+    :param per_beta_episodes: finished episodes over which β grows linearly to 1 [PrioritizedHerReplayBuffer
+        ``beta_episodes``]
+    :param per_eps: ε of ``p = (|δ| + ε)^α``, keeps every priority above 0 [PrioritizedHerReplayBuffer ``eps``]
+    :param ebp_clip: clip of each transition's energy (difference) [EnergyHerReplayBuffer ``clip_energy``]
+    :param ebp_delta_t: Δt of the env's steps in the kinetic energy (``null``: the env's ``dt``, 0.04 s on Fetch)
+        [EnergyHerReplayBuffer ``delta_t``]
+    :param ebp_g: gravity of the potential energy [EnergyHerReplayBuffer ``g``]
+    :param ebp_mass: the object's mass [EnergyHerReplayBuffer ``mass``]
+    """
+
+    prioritization: str = setting("none", _one_of(*REPLAY_PRIORITIZATIONS))
+    per_alpha: float = setting(0.6, _positive)
+    per_beta: float = setting(0.4, _probability)
+    per_beta_episodes: int = setting(20_000, _at_least(1))
+    per_eps: float = setting(1e-6, _positive)
+    ebp_clip: float = setting(0.5, _positive)
+    ebp_delta_t: float | None = setting(None, _positive_number)
+    ebp_g: float = setting(9.81, _at_least(0))
+    ebp_mass: float = setting(1.0, _positive)
+
+
+@dataclass(frozen=True)
 class EvalSettings:
     """``eval``: deterministic test episodes during training.
 
@@ -286,6 +328,7 @@ class RunSettings:
     agent: AgentSettings = field(default_factory=AgentSettings)
     her: HerSettings = field(default_factory=HerSettings)
     cai: CAISettings = field(default_factory=CAISettings)
+    replay: ReplaySettings = field(default_factory=ReplaySettings)
     eval: EvalSettings = field(default_factory=EvalSettings)
     checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
 
@@ -476,6 +519,7 @@ _SECTIONS: dict[str, type] = {
     "agent": AgentSettings,
     "her": HerSettings,
     "cai": CAISettings,
+    "replay": ReplaySettings,
     "eval": EvalSettings,
     "checkpoint": CheckpointSettings,
 }
@@ -547,6 +591,7 @@ def validate_config(config: Config) -> None:
                 f"cai.active_eps={cai['active_eps']} + agent.random_eps={agent['random_eps']} = {total} exceeds 1 "
                 "(both are per-step probabilities)"
             ) from None
+    _validate_replay(config)
     newest = cai["rescore_newest_only"]
     if newest is not None and (isinstance(newest, bool) or not isinstance(newest, int) or newest < 1):
         raise ConfigError(f"Configuration value cai.rescore_newest_only={newest!r} must be null or a positive integer")
@@ -557,6 +602,22 @@ def validate_config(config: Config) -> None:
         raise ConfigError(f"Configuration value cai.round_lag={cai['round_lag']!r}: {error}") from None
     if cai["bonus"] is False and cai["extrinsic_scale"] != 1.0:
         raise ConfigError("cai.extrinsic_scale only applies with cai.bonus=true")
+
+
+def _validate_replay(config: Config) -> None:
+    """``replay.prioritization`` replaces the CAI components, and PER needs an algorithm that hands back TD errors."""
+    mode = config["replay"]["prioritization"]
+    if mode == "none":
+        return
+    from sb3_cai.components import uses_cai_model
+
+    if uses_cai_model(config):
+        raise ConfigError(
+            f"replay.prioritization={mode!r} replaces the CAI components: use it with cai.prioritization=uniform, "
+            "cai.bonus=false and cai.active=false"
+        )
+    if mode == "per" and config["algo"] not in ("ddpg", "td3", "sac"):
+        raise ConfigError(f"replay.prioritization='per' needs algo=ddpg, td3 or sac (got algo={config['algo']!r})")
 
 
 def _validate_schedule(cai: Config) -> None:

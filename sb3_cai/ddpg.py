@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3 import DDPG
+from stable_baselines3 import DDPG, TD3
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
@@ -29,7 +29,107 @@ def sparse_return_bounds(gamma: float) -> tuple[float, float]:
     return -1.0 / (1.0 - gamma), 0.0
 
 
-class RegularizedDDPG(DDPG):
+def mse_critic_loss(current_qs: tuple[th.Tensor, ...], target: th.Tensor) -> th.Tensor:
+    """
+    ``Σ_critics mean((Q − target)²)``: SB3's critic loss of TD3/DDPG (and, halved, of SAC).
+
+    :param current_qs: Each critic's Q(s, a), shape (B, 1).
+    :param target: The TD target, shape (B, 1).
+    """
+    loss = sum(F.mse_loss(q, target) for q in current_qs)
+    assert isinstance(loss, th.Tensor)
+    return loss
+
+
+class HookedTD3(TD3):
+    """
+    SB3's TD3 whose update loop calls three hooks in place of its inline terms: :meth:`td_target`, :meth:`critic_loss`
+    and :meth:`actor_loss`. With the defaults it trains exactly like SB3's TD3 (and, under :class:`RegularizedDDPG`
+    with its options off, like SB3's DDPG): same operations, same random draws. The loop is SB3's TD3 ``train()``
+    (2.9), copied once here; :class:`RegularizedDDPG` and the PER algorithms (:mod:`sb3_cai.per`) override hooks only.
+
+    :param args: Positional arguments of :class:`stable_baselines3.TD3`.
+    :param kwargs: Keyword arguments of :class:`stable_baselines3.TD3`.
+    """
+
+    def td_target(self, rewards: th.Tensor, dones: th.Tensor, discounts: th.Tensor | float, next_q: th.Tensor) -> th.Tensor:
+        """
+        ``r + (1 − done) · γ · Q'(s', π'(s'))``.
+
+        :param rewards: Rewards, shape (B, 1).
+        :param dones: Termination flags (timeouts already excluded by the buffer), shape (B, 1).
+        :param discounts: γ, or per-sample discounts of n-step replay.
+        :param next_q: Target critic's values of the next states and the target actor's actions, shape (B, 1).
+        """
+        return rewards + (1 - dones) * discounts * next_q
+
+    def critic_loss(self, current_qs: tuple[th.Tensor, ...], target: th.Tensor, data: Any) -> th.Tensor:
+        """
+        The critic loss of a batch: :func:`mse_critic_loss` (SB3's); :class:`sb3_cai.per.PrioritizedReplayMixin`
+        weights it and hands the TD errors to the buffer.
+
+        :param current_qs: Each critic's Q(s, a), shape (B, 1).
+        :param target: The TD target (:meth:`td_target`), shape (B, 1), without gradient.
+        :param data: The sampled batch (a PER batch carries ``weights`` and ``cells``).
+        """
+        return mse_critic_loss(current_qs, target)
+
+    def actor_loss(self, observations: Any) -> tuple[th.Tensor, th.Tensor]:
+        """
+        ``−mean Q(s, π(s))``.
+
+        :param observations: A batch of (normalised) observations.
+        :return: ``(loss, penalty)``, the penalty a term of the loss logged alone (0 here).
+        """
+        return -self.critic.q1_forward(observations, self.actor(observations)).mean(), th.zeros(())
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """SB3's TD3/DDPG update loop with :meth:`td_target`, :meth:`critic_loss` and :meth:`actor_loss`."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        actor_losses: list[float] = []
+        critic_losses: list[float] = []
+        penalties: list[float] = []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            discounts = data.discounts if data.discounts is not None else self.gamma
+            with th.no_grad():
+                # DDPG sets target_policy_noise to 0; kept general like SB3's loop (same random draws).
+                noise = data.actions.clone().data.normal_(0, self.target_policy_noise)
+                noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+                next_actions = (self.actor_target(data.next_observations) + noise).clamp(-1, 1)
+                next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
+                next_q, _ = th.min(next_q, dim=1, keepdim=True)
+                target = self.td_target(data.rewards, data.dones, discounts, next_q)
+            current = self.critic(data.observations, data.actions)
+            critic_loss = self.critic_loss(current, target, data)
+            critic_losses.append(critic_loss.item())
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            if self._n_updates % self.policy_delay == 0:
+                actor_loss, penalty = self.actor_loss(data.observations)
+                actor_losses.append(actor_loss.item())
+                penalties.append(float(penalty.detach()))
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if actor_losses:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
+            if isinstance(self, RegularizedDDPG):  # the term exists only there
+                self.logger.record("train/action_l2_penalty", np.mean(penalties))
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+
+
+class RegularizedDDPG(HookedTD3, DDPG):
     """
     SB3 DDPG with an optional action L2 penalty in the actor loss and an optional clip of the critic's TD target.
 
@@ -95,48 +195,3 @@ class RegularizedDDPG(DDPG):
         loss = -self.critic.q1_forward(observations, actions).mean()
         penalty = self.action_l2_penalty * actions.pow(2).mean() if self.action_l2_penalty > 0 else th.zeros(())
         return loss + penalty, penalty
-
-    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        """The TD3/DDPG update loop of SB3 with :meth:`td_target` and :meth:`actor_loss` in place of the plain terms."""
-        self.policy.set_training_mode(True)
-        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        actor_losses: list[float] = []
-        critic_losses: list[float] = []
-        penalties: list[float] = []
-        for _ in range(gradient_steps):
-            self._n_updates += 1
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            discounts = data.discounts if data.discounts is not None else self.gamma
-            with th.no_grad():
-                # DDPG sets target_policy_noise to 0; kept general like SB3's loop (same random draws).
-                noise = data.actions.clone().data.normal_(0, self.target_policy_noise)
-                noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
-                next_actions = (self.actor_target(data.next_observations) + noise).clamp(-1, 1)
-                next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
-                next_q, _ = th.min(next_q, dim=1, keepdim=True)
-                target = self.td_target(data.rewards, data.dones, discounts, next_q)
-            current = self.critic(data.observations, data.actions)
-            critic_loss = sum(F.mse_loss(q, target) for q in current)
-            assert isinstance(critic_loss, th.Tensor)
-            critic_losses.append(critic_loss.item())
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
-
-            if self._n_updates % self.policy_delay == 0:
-                actor_loss, penalty = self.actor_loss(data.observations)
-                actor_losses.append(actor_loss.item())
-                penalties.append(float(penalty.detach()))
-                self.actor.optimizer.zero_grad()
-                actor_loss.backward()
-                self.actor.optimizer.step()
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
-                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
-
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        if actor_losses:
-            self.logger.record("train/actor_loss", np.mean(actor_losses))
-            self.logger.record("train/action_l2_penalty", np.mean(penalties))
-        self.logger.record("train/critic_loss", np.mean(critic_losses))

@@ -18,6 +18,8 @@ preset                        prioritization  bonus  active  notes
 ``cai-all-es``                rank            yes    yes     ``cai-all``, rounds stopped early
 ``cai-all-es-pipe``           rank            yes    yes     ``cai-all-es``, rounds in a worker process
 ``cai-intrinsic``             uniform         yes    no      no HER, bonus-only reward
+``her-per``                   PER             no     no      HER + prioritized experience replay
+``her-ebp``                   EBP             no     no      HER + energy-based prioritization
 ============================  ==============  =====  ======  =====================================
 
 Everything here is override data on top of the schema's defaults (:data:`sb3_cai.config.DEFAULTS`, the one place
@@ -85,6 +87,10 @@ PRESETS: dict[str, Config] = {
     },
     # Bonus-only reward in [0, λ·max_score]: the cap at 0 that protects the sparse task reward would zero it, so it is lifted.
     "cai-intrinsic": {"cai": {"bonus": True, "extrinsic_scale": 0.0, "reward_max": 1.0}, "her": {"enabled": False}},
+    # The paper's replay baselines on the same DDPG + HER (Table S3): PER with Table S5's α 0.6 and β 0.4 -> 1 over
+    # 20,000 episodes (the schema's replay defaults), EBP with its clip 0.5 and the env's Δt.
+    "her-per": {"replay": {"prioritization": "per"}},
+    "her-ebp": {"replay": {"prioritization": "ebp"}},
 }
 
 #: The paper's two DDPG terms that SB3's DDPG lacks (Table S3): action L2 penalty 1 and Q targets clipped to
@@ -112,6 +118,8 @@ ENV_SETTINGS: dict[str, Config] = {
             "min_var": 1e-6,
             "max_var": 5.0,
         },
+        # The env has no dt attribute for EBP to read: its step is the reference's dt 0.1 (envs/one_d_slide.py DT).
+        "replay": {"ebp_delta_t": 0.1},
     },
     "FetchPush-v4": {"agent": PAPER_DDPG_REGULARISERS, "cai": {"target_scale": 50.0}},
     "FetchPickAndPlace-v4": {"agent": PAPER_DDPG_REGULARISERS, "cai": {"target_scale": 50.0}},

@@ -158,6 +158,13 @@ def _agent_class(algo: str) -> type[OffPolicyAlgorithm]:
         from sb3_cai.ddpg import RegularizedDDPG
 
         return RegularizedDDPG
+    if algo.startswith("per_"):
+        from sb3_cai.per import PER_ALGORITHMS
+
+        base = algo.removeprefix("per_")
+        if base not in PER_ALGORITHMS:
+            raise ConfigError(f"replay.prioritization='per' has no {base!r} algorithm; use ddpg, td3 or sac")
+        return PER_ALGORITHMS[base]
     return algorithm_class(algo)
 
 
@@ -250,7 +257,8 @@ def make_vec_env(config: Config, *, evaluation: bool = False) -> VecEnv:
 
 
 def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> OffPolicyAlgorithm:
-    """The SB3 agent of a run: DDPG + (CAI)HerReplayBuffer with the paper's base settings (spec §3, Table S3).
+    """The SB3 agent of a run: DDPG + a HER buffer (SB3's, CAI's, PER's or EBP's) with the paper's base settings
+    (spec §3, Table S3).
 
     :param config: The run configuration.
     :param env: The training VecEnv.
@@ -258,10 +266,10 @@ def build_agent(config: Config, env: VecEnv, tensorboard_log: str | None) -> Off
     """
     components = run_components(config, episode_length(config["env"]))
     replay_buffer_class: type[HerReplayBuffer] = HerReplayBuffer
-    if components.cai_buffer:
-        from sb3_cai.buffers import CAIHerReplayBuffer
+    if components.buffer != HerReplayBuffer.__name__:
+        import sb3_cai
 
-        replay_buffer_class = CAIHerReplayBuffer
+        replay_buffer_class = getattr(sb3_cai, components.buffer)
     kwargs: dict[str, Any] = {
         **components.agent_kwargs,
         "replay_buffer_class": replay_buffer_class,

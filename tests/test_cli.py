@@ -34,8 +34,10 @@ from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIDiagnosticsCallback, CAIModelTrainingCallback
 from sb3_cai.components import training_callback_kwargs
 from sb3_cai.config import DEFAULTS, ConfigError, parse_overrides
+from sb3_cai.ebp import EnergyHerReplayBuffer
 from sb3_cai.evaluation import RESULT_FIELDS, read_results
 from sb3_cai.influence import CAIModel
+from sb3_cai.per import PrioritizedDDPG, PrioritizedHerReplayBuffer
 from sb3_cai.presets import DEFAULT_RUN, PRESETS, make_config
 from sb3_cai.training import STOPPED_KEY
 from sb3_cai.wrappers import CAIBonusWrapper
@@ -165,7 +167,13 @@ PRESET_TABLE: dict[str, tuple[str, bool, bool, float, bool]] = {
     "cai-all-es": ("rank", True, True, 0.0, True),
     "cai-all-es-pipe": ("rank", True, True, 0.0, True),
     "cai-intrinsic": ("uniform", True, False, 0.3, False),
+    "her-per": ("uniform", False, False, 0.3, True),
+    "her-ebp": ("uniform", False, False, 0.3, True),
 }
+
+#: ``replay.prioritization`` of the presets that set it (the others: ``none``), and how docs/presets.md names it.
+REPLAY_PRESETS = {"her-per": "per", "her-ebp": "ebp"}
+REPLAY_DOC_NAMES = {"per": "PER", "ebp": "EBP"}
 
 
 #: ``cai`` keys added to sb3-cai after the runs of tests/data/preset_runs were saved, with their defaults.
@@ -254,7 +262,8 @@ def test_preset_table_matches_the_docs() -> None:
     assert set(rows) == set(PRESETS)
     for preset, (prioritization, bonus, active, _, _) in PRESET_TABLE.items():
         doc_prio, doc_bonus, doc_active = rows[preset]
-        assert doc_prio.startswith(prioritization), preset
+        replay = REPLAY_PRESETS.get(preset)
+        assert doc_prio.startswith(REPLAY_DOC_NAMES[replay] if replay else prioritization), preset
         assert (doc_bonus != "–") == bonus, preset
         assert (doc_active != "–") == active, preset
 
@@ -277,7 +286,14 @@ def test_preset_effective_configuration_and_components(preset: str) -> None:
         agent = training.build_agent(config, env, tensorboard_log=None)
         buffer = agent.replay_buffer
         uses_cai = prioritization != "uniform" or bonus or active
-        assert type(buffer) is (CAIHerReplayBuffer if uses_cai else HerReplayBuffer)
+        replay = REPLAY_PRESETS.get(preset, "none")
+        assert config["replay"]["prioritization"] == replay
+        expected_buffer = {"per": PrioritizedHerReplayBuffer, "ebp": EnergyHerReplayBuffer}.get(
+            replay, CAIHerReplayBuffer if uses_cai else HerReplayBuffer
+        )
+        assert type(buffer) is expected_buffer
+        if replay == "per":
+            assert isinstance(agent, PrioritizedDDPG)
         assert buffer.n_sampled_goal == (4 if her else 0)  # type: ignore[union-attr]
         if uses_cai:
             assert buffer.prioritization == prioritization  # type: ignore[union-attr]

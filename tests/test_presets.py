@@ -28,6 +28,8 @@ EXPECTED_PRESETS = {
     "cai-all-es",
     "cai-all-es-pipe",
     "cai-intrinsic",
+    "her-per",
+    "her-ebp",
 }
 FETCH_ENVS = ["FetchPush-v4", "FetchPickAndPlace-v4", "FetchRotTable-v0", "FetchRotTableDense-v0"]
 EXPECTED_ENVS = {"OneDSlide-v0", *FETCH_ENVS}

@@ -22,11 +22,13 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.callbacks import ActiveExplorationCallback, CAIModelTrainingCallback
 from sb3_cai.components import uses_cai_model
+from sb3_cai.config import ConfigError
+from sb3_cai.ebp import EnergyHerReplayBuffer
 from sb3_cai.presets import PRESETS, make_config
 from sb3_cai.schedule import CAITrainingSchedule
 from sb3_cai.training import episode_length
 from sb3_cai.wrappers import CAIBonusWrapper
-from sb3_cai.zoo import ZOO_ENVS
+from sb3_cai.zoo import NO_ZOO_MODULE, ZOO_ENVS, zoo_hyperparams
 
 pytest.importorskip("rl_zoo3")
 
@@ -56,7 +58,29 @@ def callbacks_of(params: dict[str, Any]) -> dict[str, dict[str, Any]]:
 # --------------------------------------------------------------------------------------------- the modules
 
 
-@pytest.mark.parametrize("preset", list(PRESETS))
+#: The presets with a zoo module.
+ZOO_PRESETS = [preset for preset in PRESETS if preset not in NO_ZOO_MODULE]
+
+
+def test_per_has_no_zoo_module_and_says_why() -> None:
+    assert NO_ZOO_MODULE == ("her-per",)
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(module_name("her-per"))
+    with pytest.raises(ConfigError, match="PER algorithms"):
+        zoo_hyperparams("her-per")
+
+
+def test_ebp_module_builds_the_energy_buffer() -> None:
+    params = importlib.import_module("sb3_cai.zoo.her_ebp").hyperparams
+    for env_id in ZOO_ENVS:
+        assert zoo_eval(params[env_id]["replay_buffer_class"]) is EnergyHerReplayBuffer
+        kwargs = zoo_eval(params[env_id]["replay_buffer_kwargs"])
+        assert kwargs["clip_energy"] == 0.5 and kwargs["g"] == 9.81 and kwargs["mass"] == 1.0
+        assert kwargs["delta_t"] == (0.1 if env_id == ENV else None)  # None: the Fetch env's dt (0.04)
+        assert TRAINING not in callbacks_of(params[env_id])
+
+
+@pytest.mark.parametrize("preset", ZOO_PRESETS)
 def test_preset_module_matches_the_preset(preset: str) -> None:
     hyperparams = importlib.import_module(module_name(preset)).hyperparams
     assert set(hyperparams) == set(ZOO_ENVS)
@@ -93,7 +117,7 @@ def test_preset_module_matches_the_preset(preset: str) -> None:
             assert (schedule.first_round, schedule.train_every, schedule.end) == (200, 100, 10_200)
             assert isinstance(CAIModelTrainingCallback(**training).schedule, CAITrainingSchedule)  # plain data works
         else:
-            assert buffer_class is HerReplayBuffer
+            assert buffer_class is (EnergyHerReplayBuffer if preset == "her-ebp" else HerReplayBuffer)
             assert TRAINING not in callbacks
         exploration = callbacks[EXPLORATION]
         assert exploration["eps"] == (0.3 if cai["active"] else 0.0)

@@ -14,6 +14,10 @@ One difference to ``sb3-cai train``: the zoo trains SB3's own DDPG. Its fixed ``
 (:data:`sb3_cai.presets.PAPER_DDPG_REGULARISERS`) are turned off in these dicts (:data:`ZOO_OVERRIDES`) — the zoo
 runs are SB3 DDPG + HER with the CAI components, like ``sb3-cai train --set agent.action_l2_penalty=0 --set
 agent.q_target_clip=null``.
+
+The PER preset (``her-per``) has no module: PER needs an algorithm that hands its TD errors to the buffer and weights
+its critic loss (:mod:`sb3_cai.per`), which the zoo's SB3 DDPG does not; :func:`zoo_env_hyperparams` refuses it.
+EBP (``her-ebp``) is a buffer only and has its module.
 """
 
 from __future__ import annotations
@@ -45,10 +49,17 @@ def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
             "agent.action_l2_penalty / agent.q_target_clip need sb3_cai.RegularizedDDPG, which rl-zoo3's fixed --algo "
             "table cannot load; train such runs with `sb3-cai train`"
         )
+    if components.algo.startswith("per_"):
+        raise ConfigError(
+            "replay.prioritization='per' needs sb3_cai's PER algorithms (they hand the TD errors to the buffer), which "
+            "rl-zoo3's fixed --algo table cannot load; train such runs with `sb3-cai train`"
+        )
     agent = components.agent_kwargs
     buffer_kwargs = ", ".join(f"{key}={value!r}" for key, value in components.buffer_kwargs.items())
     # The class name keeps "HerReplayBuffer" in it: the zoo's enjoy script checks for that substring.
-    buffer_class = "importlib.import_module('sb3_cai').CAIHerReplayBuffer" if components.cai_buffer else "HerReplayBuffer"
+    buffer_class = components.buffer
+    if buffer_class != "HerReplayBuffer":
+        buffer_class = f"importlib.import_module('sb3_cai').{buffer_class}"
     params: dict[str, Any] = {
         "n_timesteps": config["episodes"] * horizon,
         "policy": "MultiInputPolicy",
@@ -77,6 +88,10 @@ def zoo_env_hyperparams(config: Config, horizon: int) -> dict[str, Any]:
     if callbacks:
         params["callback"] = callbacks
     return params
+
+
+#: Presets without a zoo module (see the module docstring).
+NO_ZOO_MODULE: tuple[str, ...] = ("her-per",)
 
 
 def zoo_hyperparams(preset: str) -> dict[str, dict[str, Any]]:
