@@ -1,11 +1,11 @@
-"""Sample-efficiency runner: train presets × seeds in parallel processes and compare their success curves.
+"""Sample-efficiency runner: train presets × seeds (× envs) as Ray tasks and compare their success curves.
 
 Each run is an ordinary ``sb3-cai train`` run (the paper's evaluation protocol: deterministic test episodes every
 ``eval.every_episodes`` training episodes, success of the final step) in ``OUT/runs/<ENV>_<PRESET>_s<SEED>``. A run
 that already has a checkpoint is resumed, so the whole study continues across sittings: start the same command
-again. When all runs have stopped (finished or interrupted), the script collects the ``results.csv`` of every run
-of the env under ``OUT/runs`` — the arms and seeds of this command first, then any others a study run in pieces left
-there — into
+again. When all runs have stopped (finished or interrupted), the script collects, for each env, the ``results.csv``
+of every run of the env under ``OUT/runs`` — the arms and seeds of this command first, then any others a study run
+in pieces left there — into
 ``OUT/<ENV>_success.csv`` (columns preset, seed, episode, success), plots mean ± std curves to ``OUT/<ENV>_success.png``
 and writes ``OUT/<ENV>_summary.json`` / ``.md``: episodes to reach 50 % and 80 % success per seed and preset (or the
 success at the budget), the CAI/HER ratio, and the wall-clock split (model training and rescoring seconds from the
@@ -16,6 +16,15 @@ Example (two cores, three seeds each of two presets, 3,000 episodes)::
     python benchmarks/sample_efficiency.py --env FetchPush-v4 --presets her cai-prio --seeds 0 1 2 --episodes 3000 \
         --out results/sample_efficiency --workers 2
 
+Each run is a Ray task (``pip install 'sb3-cai[ray]'``) that starts or resumes it with ``sb3-cai train`` in a
+subprocess, which dies with its task. By default the study starts a local Ray instance with ``--workers`` ×
+``--threads`` CPUs (``--workers`` runs at a time); ``--address`` joins a Ray cluster instead (``ray start --head`` on
+one machine, ``ray start --address HEAD:6379`` on the others): ``OUT`` must then be on a filesystem every machine
+sees at the same path, since the runs write their checkpoints and results there (docs/studies.md). A task that dies
+(a lost node, a killed worker, a training process killed or stopped by SIGTERM) is started again, up to
+``--retries`` times, and resumes the run from its last checkpoint. Ctrl-C stops the study: every run finishes its
+episode and writes a checkpoint first (Ctrl-C again: at once).
+
 A variant of a preset is an arm of its own, with a name, a preset and overrides, e.g.
 ``--arm cai-prio-a0.5 cai-prio cai.alpha=0.5`` (run directories ``<ENV>_cai-prio-a0.5_s<SEED>``); arms are compared
 with the first preset like presets are.
@@ -24,8 +33,8 @@ With ``--set eval.stop_at_success=0.8`` a run ends once it reaches 80 % test suc
 whose budget is sized for HER); the runner counts such a run as finished.
 
 The exit status is 1 when a run failed (its log is ``OUT/runs/<run>.log``; the summary of the others is still
-written). When no run of the env has an evaluation yet, nothing is summarized: the script stops with an error and
-leaves the summary files in ``OUT`` as they are (with ``--summarize-only`` too, so that a wrong ``--out`` cannot
+written). When no run of an env has an evaluation yet, that env is not summarized: the script stops with an error
+and leaves its summary files in ``OUT`` as they are (with ``--summarize-only`` too, so that a wrong ``--out`` cannot
 overwrite a study's summary with an empty one).
 
 ``--smoke`` runs a tiny version in about a minute (used by the test suite).
@@ -38,18 +47,20 @@ import csv
 import json
 import os
 import re
+import signal
+import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from common import episodes_to_reach, read_scalars
 
+from sb3_cai.checkpoints import CHECKPOINT_DIR, settle_checkpoint
 from sb3_cai.evaluation import read_results
 from sb3_cai.presets import env_short_id
 from sb3_cai.training import STOPPED_KEY
@@ -122,7 +133,37 @@ def parse_arm(values: list[str]) -> tuple[str, str, list[str]]:
     return values[0], values[1], list(values[2:])
 
 
-def launch(
+#: Test hook (fault injection): ``RUN=task`` or ``RUN=run`` entries, comma-separated. Once the named run has written
+#: a checkpoint in this attempt, its task SIGKILLs its own process (``task``: what a lost node or a killed Ray worker
+#: looks like) or the training process (``run``: what the OOM killer does); once per study folder (a
+#: ``<run>.killed`` marker in ``OUT/runs``), so that the retry runs undisturbed.
+KILL_ENV = "SB3_CAI_STUDY_KILL"
+
+#: Exit codes of ``sb3-cai train`` after SIGINT / SIGTERM (checkpoint written, see docs/cli.md): the run was stopped
+#: from outside, not failed, so the task is retried like a killed one.
+SIGNAL_EXIT_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
+
+#: What a study's tasks run: ``python -c BOOTSTRAP PARENT_PID train ...``. The training process dies with its task
+#: (Linux's parent-death signal): a retried task must never find the previous attempt still writing the run
+#: directory. Set in the child itself, not with ``preexec_fn``, which is unsafe in a process with threads (a Ray
+#: worker has many); a parent that died before the signal was set is caught by comparing the parent pid.
+BOOTSTRAP = (
+    "import ctypes, os, signal, sys\n"
+    "parent = int(sys.argv.pop(1))\n"
+    "if sys.platform.startswith('linux'):\n"
+    "    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG\n"
+    "if os.getppid() != parent:\n"
+    "    sys.exit('sb3-cai: the study task that started this run is gone')\n"
+    "from sb3_cai.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+class RunKilled(RuntimeError):
+    """The training process of a run was killed or stopped by a signal: the task is retried and resumes the run."""
+
+
+def launch_command(
     env_id: str,
     arm: tuple[str, str, list[str]],
     seed: int,
@@ -130,11 +171,12 @@ def launch(
     runs_dir: Path,
     overrides: list[str],
     threads: int,
-) -> int:
-    """Train (or resume) one run in a subprocess; returns its exit code. Output goes to ``<run>.log``.
+) -> list[str] | None:
+    """The ``sb3-cai train`` arguments that continue a run: ``--resume`` when it has a checkpoint, else a fresh start
+    (a run directory that was started but never checkpointed is emptied first); ``None`` when the run is finished.
 
-    The run is claimed with ``<run>.lock`` first: a run that another live runner holds is skipped (a run started by
-    hand with ``sb3-cai train`` holds no lock and is not protected).
+    A save that a kill interrupted after its manifest was written is completed first (what ``--resume`` would do),
+    so that a run whose only checkpoint was being moved into place is resumed rather than started again.
 
     :param env_id: Gymnasium id.
     :param arm: ``(name, preset, overrides of this arm)``; a plain preset is ``(preset, preset, [])``.
@@ -146,59 +188,144 @@ def launch(
     """
     arm_name, preset, arm_overrides = arm
     name = run_name(env_id, arm_name, seed)
-    runs_dir.mkdir(parents=True, exist_ok=True)
-    lock = runs_dir / f"{name}.lock"
-    with _claimed(lock) as holder:
-        if holder is not None:
-            # Another runner trains it now; starting it here would wipe its directory if it has no checkpoint yet.
-            print(f"skipping {name}: runner process {holder} is training it ({lock})", flush=True)
-            return 0
-        run_dir = runs_dir / name
-        command = [sys.executable, "-m", "sb3_cai", "train", "--no-progress-bar"]
-        if (run_dir / "checkpoint" / "state.json").is_file():
-            command += ["--resume", str(run_dir), "--episodes", str(episodes)]
-            state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
-            if state["episodes_done"] >= episodes:
-                return 0
-            if STOPPED_KEY in state:  # finished: it reached its eval.stop_at_success
-                print(f"skipping {name}: stopped at success at episode {state['episodes_done']}", flush=True)
-                return 0
-        else:
-            if (run_dir / "config.yaml").exists():  # started but never checkpointed: start again
-                for path in sorted(run_dir.rglob("*"), reverse=True):
-                    path.unlink() if path.is_file() else path.rmdir()
-            command += ["--preset", preset, "--env", env_id, "--seed", str(seed), "--episodes", str(episodes)]
-            command += ["--log-dir", str(runs_dir), "--run-name", name, "--set", f"torch_threads={threads}"]
-            for item in [*overrides, *arm_overrides]:
-                command += ["--set", item]
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-        with (runs_dir / f"{name}.log").open("a") as log:
-            log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
-            log.flush()
-            return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
+    run_dir = runs_dir / name
+    settle_checkpoint(run_dir / CHECKPOINT_DIR)
+    state_file = run_dir / CHECKPOINT_DIR / "state.json"
+    if state_file.is_file():
+        state = json.loads(state_file.read_text())
+        if state["episodes_done"] >= episodes:
+            return None
+        if STOPPED_KEY in state:  # finished: it reached its eval.stop_at_success
+            print(f"skipping {name}: stopped at success at episode {state['episodes_done']}", flush=True)
+            return None
+        return ["train", "--no-progress-bar", "--resume", str(run_dir), "--episodes", str(episodes)]
+    if (run_dir / "config.yaml").exists():  # started but never checkpointed: start again
+        for path in sorted(run_dir.rglob("*"), reverse=True):
+            path.unlink() if path.is_file() else path.rmdir()
+    command = ["train", "--no-progress-bar", "--preset", preset, "--env", env_id, "--seed", str(seed)]
+    command += ["--episodes", str(episodes), "--log-dir", str(runs_dir), "--run-name", name]
+    command += ["--set", f"torch_threads={threads}"]
+    for item in [*overrides, *arm_overrides]:
+        command += ["--set", item]
+    return command
 
 
-def claim_run(lock: Path) -> int | None:
-    """Take the lock file of a run (it holds this process's pid).
+def launch(
+    env_id: str,
+    arm: tuple[str, str, list[str]],
+    seed: int,
+    episodes: int,
+    runs_dir: Path,
+    overrides: list[str],
+    threads: int,
+    study_file: Path | None = None,
+) -> int:
+    """Train (or resume) one run in a subprocess, the body of a study's Ray task; returns its exit code. Output goes to
+    ``<run>.log``.
+
+    :param env_id: Gymnasium id.
+    :param arm: ``(name, preset, overrides of this arm)``; a plain preset is ``(preset, preset, [])``.
+    :param seed: Seed.
+    :param episodes: Total budget in episodes.
+    :param runs_dir: Parent folder of the run directories (absolute: a task runs in another process, maybe on another
+        machine).
+    :param overrides: ``KEY=VALUE`` overrides for every new run (the arm's own come after them).
+    :param threads: torch threads of the run.
+    :param study_file: A file the driver wrote in ``runs_dir``; a task that cannot see it runs on a machine that does
+        not share the study's filesystem, and fails (exit code 2) instead of training into a folder nobody reads.
+    :raises RunKilled: when the training process was killed or stopped by a signal (the task is then retried and
+        resumes the run from its checkpoint).
+    """
+    name = run_name(env_id, arm[0], seed)
+    if study_file is not None and not study_file.is_file():
+        print(
+            f"{name}: {study_file} is not visible on {socket.gethostname()}: a study on several machines needs its "
+            "--out folder on a filesystem they share, at the same path",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 2
+    command = launch_command(env_id, arm, seed, episodes, runs_dir, overrides, threads)
+    if command is None:
+        return 0
+    before = _checkpoint_episode(runs_dir / name)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    with (runs_dir / f"{name}.log").open("a") as log:
+        log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {socket.gethostname()}: sb3-cai {' '.join(command)}\n")
+        log.flush()
+        child = subprocess.Popen(
+            [sys.executable, "-c", BOOTSTRAP, str(os.getpid()), *command], stdout=log, stderr=subprocess.STDOUT, env=env
+        )
+        try:
+            code = _wait(child, _kill_hook(name, runs_dir), runs_dir / name, before)
+        except BaseException:
+            # Cancelled (the study was interrupted: ray.cancel raises KeyboardInterrupt here): the run finishes its
+            # episode and writes a checkpoint, as after a Ctrl-C in a terminal; the next study resumes it.
+            child.send_signal(signal.SIGTERM)
+            child.wait()
+            raise
+    if code < 0 or code in SIGNAL_EXIT_CODES:
+        how = f"signal {signal.Signals(-code).name}" if code < 0 else f"exit code {code} after a signal"
+        raise RunKilled(f"{name}: the training process was stopped ({how})")
+    return code
+
+
+def _checkpoint_episode(run_dir: Path) -> int:
+    """The episode of a run's current checkpoint (-1: none, or one being moved into place)."""
+    try:
+        return int(json.loads((run_dir / CHECKPOINT_DIR / "state.json").read_text())["episodes_done"])
+    except (OSError, ValueError, KeyError):
+        return -1
+
+
+def _kill_hook(name: str, runs_dir: Path) -> str | None:
+    """What :data:`KILL_ENV` kills for this run, once per study folder: ``"task"``, ``"run"`` or ``None``."""
+    entries = dict(item.split("=", 1) for item in os.environ.get(KILL_ENV, "").split(",") if "=" in item)
+    if entries.get(name) not in ("task", "run") or (runs_dir / f"{name}.killed").exists():
+        return None
+    return entries[name]
+
+
+def _wait(child: subprocess.Popen[bytes], kill: str | None, run_dir: Path, before: int) -> int:
+    """Wait for the training process; with the :data:`KILL_ENV` hook, kill as it says once a checkpoint newer than
+    ``before`` is in place."""
+    while kill is not None:
+        try:
+            return child.wait(timeout=0.05)
+        except subprocess.TimeoutExpired:
+            pass
+        if _checkpoint_episode(run_dir) > before:
+            (run_dir.parent / f"{run_dir.name}.killed").write_text(kill)
+            os.kill(os.getpid() if kill == "task" else child.pid, signal.SIGKILL)
+            kill = None
+    return child.wait()
+
+
+def claim_run(lock: Path) -> str | None:
+    """Take the lock file of a run (it holds this process's pid and host name).
 
     :param lock: The lock file's path.
-    :return: ``None`` when this process now holds the lock, else the pid of the live process that holds it (a lock
-        left by a process that no longer runs is taken over).
+    :return: ``None`` when this process now holds the lock, else who holds it (a lock left by a process of this
+        machine that no longer runs is taken over; one of another machine cannot be checked and counts as held).
     """
+    host = socket.gethostname()
     while True:
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
             try:
-                pid = int(lock.read_text().strip() or "0")
-            except (OSError, ValueError):
-                pid = 0
+                words = lock.read_text().split()  # "PID HOST"; a runner before Ray studies wrote "PID"
+                pid, holder_host = int(words[0]), words[1] if len(words) > 1 else host
+            except (OSError, ValueError, IndexError):
+                pid, holder_host = 0, host
+            if holder_host != host:
+                return f"runner process {pid} on {holder_host} (remove the lock if that runner is gone)"
             if pid > 0 and pid != os.getpid() and _process_alive(pid):
-                return pid
+                return f"runner process {pid}"
             lock.unlink(missing_ok=True)  # stale (or our own from an earlier call): take it over
             continue
         with os.fdopen(fd, "w") as handle:
-            handle.write(str(os.getpid()))
+            handle.write(f"{os.getpid()} {host}")
         return None
 
 
@@ -213,15 +340,132 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
-@contextmanager
-def _claimed(lock: Path) -> Iterator[int | None]:
-    """:func:`claim_run` for the duration of the block; yields its result and releases a lock it took."""
-    holder = claim_run(lock)
+@dataclass(frozen=True)
+class Job:
+    """One run of a study.
+
+    :param env_id: Gymnasium id.
+    :param arm: ``(name, preset, overrides)``.
+    :param seed: Seed.
+    """
+
+    env_id: str
+    arm: tuple[str, str, list[str]]
+    seed: int
+
+    @property
+    def name(self) -> str:
+        """The run directory's name."""
+        return run_name(self.env_id, self.arm[0], self.seed)
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """Where and how a study's tasks run.
+
+    :param address: A Ray cluster to join (``ray.init(address=...)``, e.g. ``auto`` or ``ray://head:10001``); ``None``
+        starts a local Ray instance for the study.
+    :param workers: Runs at a time on the local instance (ignored on a cluster, whose CPUs decide).
+    :param threads: torch threads of each run, also the CPUs its task asks Ray for.
+    :param retries: How often a task that died is started again (each resumes the run from its checkpoint).
+    """
+
+    address: str | None
+    workers: int
+    threads: int
+    retries: int
+
+
+def run_study(jobs: list[Job], episodes: int, runs_dir: Path, overrides: list[str], options: RayOptions) -> list[int]:
+    """Train (or resume) every run of a study, each as a Ray task; returns the exit codes in the order of ``jobs``.
+
+    The driver (this process) claims each run's ``<run>.lock`` first and holds it until the study ends, retries
+    included: a run that another live runner holds is skipped (exit code 0; a run started by hand with ``sb3-cai
+    train`` holds no lock and is not protected).
+
+    :param jobs: The runs.
+    :param episodes: Total budget of every run, in episodes.
+    :param runs_dir: Parent folder of the run directories.
+    :param overrides: ``KEY=VALUE`` overrides for every new run.
+    :param options: Where and how the tasks run.
+    """
+    runs_dir = runs_dir.resolve()
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    codes = [0] * len(jobs)
+    claimed: list[Path] = []
     try:
-        yield holder
+        todo = []
+        for index, job in enumerate(jobs):
+            lock = runs_dir / f"{job.name}.lock"
+            holder = claim_run(lock)
+            if holder is not None:
+                # Another runner trains it now; starting it here would wipe its directory if it has no checkpoint yet.
+                print(f"skipping {job.name}: {holder} is training it ({lock})", flush=True)
+                continue
+            claimed.append(lock)
+            todo.append(index)
+        if todo:
+            results = _run_on_ray([jobs[i] for i in todo], episodes, runs_dir, overrides, options)
+            for index, code in zip(todo, results, strict=True):
+                codes[index] = code
     finally:
-        if holder is None:
+        for lock in claimed:
             lock.unlink(missing_ok=True)
+    return codes
+
+
+def _run_on_ray(jobs: list[Job], episodes: int, runs_dir: Path, overrides: list[str], options: RayOptions) -> list[int]:
+    """One Ray task per job (see :func:`run_study`); a Ctrl-C cancels them, and each run writes a checkpoint first."""
+    try:
+        import ray
+        import ray.exceptions
+    except ImportError:
+        raise SystemExit("the study runner needs Ray: pip install 'sb3-cai[ray]' (or pip install ray)") from None
+    if options.address is None:
+        ray.init(address="local", num_cpus=options.workers * options.threads, include_dashboard=False)
+    else:
+        ray.init(address=options.address)
+    # The task's code travels with it (benchmarks/ is a folder of scripts, not installed on the cluster's machines).
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    study_file = runs_dir / f".study-{uuid.uuid4().hex}"
+    study_file.write_text(f"{os.getpid()} {socket.gethostname()}\n")
+    task: Any = ray.remote(launch).options(num_cpus=options.threads, max_retries=options.retries, retry_exceptions=[RunKilled])
+    refs = [
+        task.remote(job.env_id, job.arm, job.seed, episodes, runs_dir, overrides, options.threads, study_file) for job in jobs
+    ]
+    names = {ref: job.name for ref, job in zip(refs, jobs, strict=True)}
+    codes: dict[Any, int] = {}
+    pending = list(refs)
+    try:
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                codes[done[0]] = _task_code(ray, done[0], names[done[0]])
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: {len(pending)} runs write a checkpoint and stop (Ctrl-C again: at once)", flush=True)
+            for ref in pending:
+                ray.cancel(ref)
+            for ref in pending:
+                codes[ref] = _task_code(ray, ref, names[ref])
+            raise
+    finally:
+        study_file.unlink(missing_ok=True)
+        ray.shutdown()
+    return [codes[ref] for ref in refs]
+
+
+def _task_code(ray: Any, ref: Any, name: str) -> int:
+    """A finished task's exit code; a task that failed for good (its retries spent, or cancelled) counts as 1."""
+    try:
+        code = int(ray.get(ref))
+    except ray.exceptions.TaskCancelledError:
+        print(f"{name}: cancelled (resumes from its checkpoint at the next start)", flush=True)
+        return 1
+    except ray.exceptions.RayError as error:
+        print(f"{name}: failed after its retries: {str(error).strip().splitlines()[-1]}", flush=True)
+        return 1
+    print(f"{name}: exit code {code}", flush=True)
+    return code
 
 
 def time_split(run_dir: Path) -> dict[str, float | None]:
@@ -414,15 +658,23 @@ def main(argv: list[str] | None = None) -> int:
     :param argv: Arguments (default ``sys.argv[1:]``).
     """
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
+    parser.add_argument("--env", nargs="+", default=["FetchPush-v4"], help="one or more envs, each summarized apart")
     parser.add_argument(
         "--presets", nargs="*", default=["her", "cai-prio"], help="the first is the baseline; none: only the --arm variants"
     )
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--episodes", type=int, default=3_000)
     parser.add_argument("--out", default="results/sample_efficiency")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (one per core)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="parallel runs of the local Ray instance (one per core)"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (the CPUs its task asks Ray for)")
+    parser.add_argument(
+        "--address", default=None, help="join this Ray cluster (e.g. auto, or HEAD_IP:6379) instead of a local instance"
+    )
+    parser.add_argument(
+        "--retries", type=int, default=3, help="restarts of a run whose task died (each resumes from its checkpoint)"
+    )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every new run")
     parser.add_argument(
         "--arm",
@@ -443,32 +695,38 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     runs_dir = out / "runs"
     out.mkdir(parents=True, exist_ok=True)
-    arms = [(preset, preset, []) for preset in args.presets] + [parse_arm(values) for values in args.arm]
+    arms: list[tuple[str, str, list[str]]] = [(preset, preset, []) for preset in args.presets] + [
+        parse_arm(values) for values in args.arm
+    ]
     names = [arm[0] for arm in arms]
     if not names:
         raise SystemExit("nothing to run: give --presets and/or --arm")
     if len(set(names)) != len(names):
         raise SystemExit(f"arm names must be unique, got {names}")
-    jobs = [(arm, seed) for seed in args.seeds for arm in arms]
+    envs = list(dict.fromkeys(args.env))
+    jobs = [Job(env_id, arm, seed) for env_id in envs for seed in args.seeds for arm in arms]
     failed = False
     if not args.summarize_only:
         start = time.time()
-        with ThreadPoolExecutor(max_workers=args.workers) as pool:
-            codes = list(
-                pool.map(lambda job: launch(args.env, job[0], job[1], args.episodes, runs_dir, overrides, args.threads), jobs)
-            )
+        options = RayOptions(args.address, args.workers, args.threads, args.retries)
+        codes = run_study(jobs, args.episodes, runs_dir, overrides, options)
         print(f"{len(jobs)} runs, exit codes {codes}, {time.time() - start:.0f} s")
         failed = any(codes)
         if failed:
             print(f"some runs failed: see the logs in {runs_dir}; the exit status says so", file=sys.stderr)
-    summary_arms, summary_seeds = study_arms_and_seeds(args.env, names, args.seeds, runs_dir)
-    if summary_arms != names or summary_seeds != sorted(args.seeds):
-        print(f"the summary covers every run found in {runs_dir}: arms {summary_arms}, seeds {summary_seeds}")
-    try:
-        summary = summarize(args.env, summary_arms, summary_seeds, runs_dir, out)
-    except NoEvaluationsError as error:
-        raise SystemExit(str(error)) from None
-    print(summary_markdown(summary))
+    errors = []
+    for env_id in envs:
+        summary_arms, summary_seeds = study_arms_and_seeds(env_id, names, args.seeds, runs_dir)
+        if summary_arms != names or summary_seeds != sorted(args.seeds):
+            print(f"the {env_id} summary covers every run found in {runs_dir}: arms {summary_arms}, seeds {summary_seeds}")
+        try:
+            summary = summarize(env_id, summary_arms, summary_seeds, runs_dir, out)
+        except NoEvaluationsError as error:
+            errors.append(str(error))  # the other envs are still summarized
+            continue
+        print(summary_markdown(summary))
+    if errors:
+        raise SystemExit("\n".join(errors))
     return 1 if failed else 0
 
 

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -65,45 +66,70 @@ def test_a_run_in_progress_is_not_restarted_by_a_second_runner(tmp_path: Path) -
     (run_dir / "config.yaml").write_text("started, no checkpoint yet\n")  # what a runner would wipe and restart
     lock = runs / f"{name}.lock"
     other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    host = socket.gethostname()
+    options = bench.RayOptions(address=None, workers=1, threads=1, retries=0)
     try:
-        lock.write_text(str(other.pid))
-        assert bench.claim_run(lock) == other.pid
-        assert bench.launch("OneDSlide-v0", ("her", "her", []), 0, 5, runs, [], 1) == 0
+        lock.write_text(str(other.pid))  # the format of the runner before Ray studies: a pid alone
+        assert bench.claim_run(lock) == f"runner process {other.pid}"
+        lock.write_text(f"{other.pid} {host}")
+        assert bench.claim_run(lock) == f"runner process {other.pid}"
+        # every run of the study is held elsewhere: nothing is launched (not even Ray), nothing is touched
+        assert bench.run_study([bench.Job("OneDSlide-v0", ("her", "her", []), 0)], 5, runs, [], options) == [0]
         assert (run_dir / "config.yaml").read_text() == "started, no checkpoint yet\n"
-        assert lock.read_text() == str(other.pid)  # the other runner's lock is left alone
+        assert lock.read_text() == f"{other.pid} {host}"  # the other runner's lock is left alone
     finally:
         other.kill()
         other.wait()
     # The holder is gone: the lock is stale and is taken over (and then released by this process).
     assert bench.claim_run(lock) is None
-    assert lock.read_text() == str(os.getpid())
+    assert lock.read_text() == f"{os.getpid()} {host}"
+    # A lock of another machine cannot be checked: it counts as held, and the message says what to do.
+    lock.write_text(f"{os.getpid()} elsewhere.example")
+    assert (
+        bench.claim_run(lock) == f"runner process {os.getpid()} on elsewhere.example (remove the lock if that runner is gone)"
+    )
     lock.unlink()
 
 
-def test_a_run_stopped_at_success_is_finished_for_the_runner(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_a_run_stopped_at_success_is_finished_for_the_runner(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A checkpoint marked by ``eval.stop_at_success`` is not resumed (the resume would refuse), however large the
-    budget; an unmarked checkpoint below the budget is."""
+    budget; an unmarked checkpoint below the budget is, and one at the budget is finished."""
     bench = load_benchmark("sample_efficiency")
     runs = tmp_path / "runs"
     name = bench.run_name("OneDSlide-v0", "cai-prio", 0)
     (runs / name / "checkpoint").mkdir(parents=True)
     state = {"episodes_done": 400, "num_timesteps": 12_000, STOPPED_KEY: {"success_rate": 0.8, "episode": 400}}
     (runs / name / "checkpoint" / "state.json").write_text(json.dumps(state))
-    launched: list[list[str]] = []
-
-    def fake_run(command: list[str], **kwargs: object) -> subprocess.CompletedProcess[str]:
-        launched.append(command)
-        return subprocess.CompletedProcess(command, 0)
-
-    monkeypatch.setattr(bench.subprocess, "run", fake_run)
-    assert bench.launch("OneDSlide-v0", ("cai-prio", "cai-prio", []), 0, 3000, runs, [], 1) == 0
-    assert launched == [] and "stopped at success at episode 400" in capsys.readouterr().out
+    arm = ("cai-prio", "cai-prio", [])
+    assert bench.launch_command("OneDSlide-v0", arm, 0, 3000, runs, [], 1) is None
+    assert "stopped at success at episode 400" in capsys.readouterr().out
     del state[STOPPED_KEY]
     (runs / name / "checkpoint" / "state.json").write_text(json.dumps(state))
-    assert bench.launch("OneDSlide-v0", ("cai-prio", "cai-prio", []), 0, 3000, runs, [], 1) == 0
-    assert len(launched) == 1 and "--resume" in launched[0] and launched[0][-1] == "3000"
+    command = bench.launch_command("OneDSlide-v0", arm, 0, 3000, runs, [], 1)
+    assert command == ["train", "--no-progress-bar", "--resume", str(runs / name), "--episodes", "3000"]
+    assert bench.launch_command("OneDSlide-v0", arm, 0, 400, runs, [], 1) is None
+
+
+def test_a_checkpoint_killed_while_moved_into_place_is_resumed_not_restarted(tmp_path: Path) -> None:
+    """A kill between a checkpoint's manifest and its rename leaves it in ``checkpoint.next/``: the runner completes
+    the save (as ``--resume`` would) and resumes, instead of taking the run for never checkpointed and wiping it."""
+    bench = load_benchmark("sample_efficiency")
+    runs = tmp_path / "runs"
+    run_dir = runs / bench.run_name("OneDSlide-v0", "her", 0)
+    (run_dir / "checkpoint.next").mkdir(parents=True)
+    (run_dir / "config.yaml").write_text("preset: her\n")
+    (run_dir / "checkpoint.next" / "state.json").write_text(json.dumps({"episodes_done": 10, "num_timesteps": 300}))
+    (run_dir / "checkpoint.next" / "manifest.json").write_text(json.dumps({"episode": 10, "parts": {}}))
+    command = bench.launch_command("OneDSlide-v0", ("her", "her", []), 0, 20, runs, [], 1)
+    assert command is not None and "--resume" in command
+    assert (run_dir / "checkpoint" / "state.json").is_file() and (run_dir / "config.yaml").is_file()
+    # without a manifest the set is incomplete: the run has no checkpoint and starts again from an empty directory
+    other = runs / bench.run_name("OneDSlide-v0", "her", 1)
+    (other / "checkpoint.next").mkdir(parents=True)
+    (other / "config.yaml").write_text("preset: her\n")
+    command = bench.launch_command("OneDSlide-v0", ("her", "her", []), 1, 20, runs, ["eval.n_episodes=5"], 1)
+    assert command is not None and "--preset" in command and command[-2:] == ["--set", "eval.n_episodes=5"]
+    assert list(other.iterdir()) == []
 
 
 def test_summary_table_shows_the_range_of_episodes_while_seeds_differ() -> None:
@@ -178,7 +204,7 @@ def test_failed_runs_set_the_exit_status_and_never_overwrite_a_summary(
     out.mkdir()
     (out / "OneDSlide-v0_summary.md").write_text("earlier summary")
     codes = {"her": 0, "cai-prio": 1}
-    monkeypatch.setattr(bench, "launch", lambda env_id, arm, seed, *rest: codes[arm[0]])
+    monkeypatch.setattr(bench, "run_study", lambda jobs, *rest: [codes[job.arm[0]] for job in jobs])
     command = ["--env", "OneDSlide-v0", "--presets", "her", "cai-prio", "--seeds", "0", "--out", str(out), "--episodes", "4"]
     # every run "ran" but none left an evaluation: no summary of nothing, the earlier one stays
     with pytest.raises(SystemExit, match=r"no evaluations of OneDSlide-v0 for arms \['her', 'cai-prio'\]"):
@@ -194,3 +220,23 @@ def test_failed_runs_set_the_exit_status_and_never_overwrite_a_summary(
     assert summary["presets"]["cai-prio"]["seeds"] == {}
     codes["cai-prio"] = 0
     assert bench.main(command) == 0
+
+
+def test_a_study_of_several_envs_is_summarized_per_env(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    out = tmp_path / "se"
+    header = "episode,timesteps,success_rate,mean_return,wall_time_s\n"
+    for env_id, success in (("OneDSlide-v0", 0.5), ("FetchPush-v4", 0.75)):
+        run_dir = out / "runs" / bench.run_name(env_id, "her", 0)
+        run_dir.mkdir(parents=True)
+        (run_dir / "results.csv").write_text(header + f"4,120,{success},-10.0,3.0\n")
+    command = ["--env", "OneDSlide-v0", "FetchPush-v4", "--presets", "her", "--seeds", "0", "--out", str(out)]
+    assert bench.main([*command, "--summarize-only"]) == 0
+    for env_id, success in (("OneDSlide-v0", 0.5), ("FetchPush-v4", 0.75)):
+        summary = json.loads((out / f"{env_id}_summary.json").read_text())
+        assert (summary["env"], summary["presets"]["her"]["seeds"]["0"]["final_success"]) == (env_id, success)
+    # an env without evaluations is an error naming it; the others are still summarized
+    (out / "FetchPush-v4_summary.json").unlink()
+    with pytest.raises(SystemExit, match=r"no evaluations of FetchPickAndPlace-v4 for arms \['her'\]"):
+        bench.main(["--env", "FetchPickAndPlace-v4", "FetchPush-v4", *command[3:], "--summarize-only"])
+    assert (out / "FetchPush-v4_summary.json").is_file() and not (out / "FetchPickAndPlace-v4_summary.json").exists()

@@ -1,0 +1,113 @@
+"""Studies on Ray (benchmarks/sample_efficiency.py): a local Ray instance on 2 CPUs runs tiny runs as tasks, kills
+two of them after their first checkpoint (the task's own process, as a lost node or a killed worker; the training
+process, as the OOM killer), and the retried tasks resume the runs to exactly what uninterrupted runs give."""
+
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+import ray  # noqa: F401  (the tests extra has Ray: this module must fail, not skip, without it)
+import torch as th
+from helpers import BENCHMARKS, TINY_RUN_OVERRIDES, load_benchmark
+
+SCRIPT = BENCHMARKS / "sample_efficiency.py"
+ENV_ID = "OneDSlide-v0"
+EPISODES = 20  # evaluations and checkpoints at 10 and 20: the kill falls after the first, the retry does the rest
+OVERRIDES = [*TINY_RUN_OVERRIDES, "eval.n_episodes=5"]
+
+
+def _results(run_dir: Path) -> list[list[str]]:
+    """results.csv without the wall-clock column."""
+    with (run_dir / "results.csv").open() as handle:
+        return [row[:4] for row in csv.reader(handle)]
+
+
+def _policy(run_dir: Path) -> dict[str, th.Tensor]:
+    with zipfile.ZipFile(run_dir / "checkpoint" / "model.zip") as archive:
+        return th.load(io.BytesIO(archive.read("policy.pth")), weights_only=True)
+
+
+def _commands(log: Path) -> list[str]:
+    """The ``sb3-cai`` command lines a run's log records, one per start of its task."""
+    return [line.split(": ", 1)[1] for line in log.read_text().splitlines() if line.startswith("# ")]
+
+
+def test_a_study_on_local_ray_resumes_killed_tasks_exactly(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    out, reference = tmp_path / "study", tmp_path / "reference"
+    arms = {"her": ("her", "her", []), "cai-prio": ("cai-prio", "cai-prio", [])}
+    names = {arm: bench.run_name(ENV_ID, arm, 0) for arm in arms}
+    # The uninterrupted runs: the command the runner builds, by hand, beside the study.
+    references = []
+    for arm in arms.values():
+        command = bench.launch_command(ENV_ID, arm, 0, EPISODES, reference, OVERRIDES, 1)
+        references.append(subprocess.Popen([sys.executable, "-m", "sb3_cai", *command], stdout=subprocess.DEVNULL))
+    study = [sys.executable, str(SCRIPT), "--env", ENV_ID, "--presets", *arms, "--seeds", "0"]
+    study += ["--episodes", str(EPISODES), "--workers", "2", "--out", str(out)]
+    for item in OVERRIDES:
+        study += ["--set", item]
+    kills = f"{names['her']}=task,{names['cai-prio']}=run"
+    env = dict(os.environ, **{bench.KILL_ENV: kills})
+    result = subprocess.run(study, capture_output=True, text=True, timeout=600, env=env, check=False)
+    assert all(process.wait(timeout=600) == 0 for process in references)
+    assert result.returncode == 0, result.stdout + result.stderr
+    runs = out / "runs"
+    for arm, how in (("her", "task"), ("cai-prio", "run")):
+        name = names[arm]
+        assert (runs / f"{name}.killed").read_text() == how  # the hook fired, once
+        commands = _commands(runs / f"{name}.log")
+        # started, killed after its first checkpoint, retried by Ray: the retry resumed instead of starting again
+        assert len(commands) == 2 and "--resume" not in commands[0], commands
+        assert commands[1] == f"sb3-cai train --no-progress-bar --resume {runs / name} --episodes {EPISODES}"
+        assert _results(runs / name) == _results(reference / name)
+        assert [row[0] for row in _results(runs / name)] == ["episode", "10", "20"]
+        first, second = _policy(runs / name), _policy(reference / name)
+        assert first.keys() == second.keys() and all(th.equal(first[key], second[key]) for key in first)
+        assert not (runs / f"{name}.lock").exists()  # released when the study ended
+    assert not list(runs.glob(".study-*"))
+    summary = json.loads((out / f"{ENV_ID}_summary.json").read_text())
+    assert list(summary["presets"]) == ["her", "cai-prio"]
+    assert all(entry["seeds"]["0"]["episodes_trained"] == EPISODES for entry in summary["presets"].values())
+    with (out / f"{ENV_ID}_success.csv").open() as handle:
+        assert len(list(csv.DictReader(handle))) == 4
+    assert (out / f"{ENV_ID}_success.png").stat().st_size > 1000
+    assert (out / f"{ENV_ID}_summary.md").read_text().startswith(f"### {ENV_ID}")
+
+
+def test_a_task_that_does_not_see_the_study_folder_fails_without_training(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """What a task on a machine without the study's shared filesystem does: exit code 2, nothing written."""
+    bench = load_benchmark("sample_efficiency")
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    code = bench.launch(ENV_ID, ("her", "her", []), 0, 10, runs, [], 1, study_file=runs / ".study-missing")
+    assert code == 2
+    assert "needs its --out folder on a filesystem they share" in capsys.readouterr().err
+    assert list(runs.iterdir()) == []
+
+
+def test_a_run_killed_for_good_fails_the_study_and_is_summarized_as_far_as_it_got(tmp_path: Path) -> None:
+    """With no retries, a run whose training process is killed after its first checkpoint counts as failed (exit
+    status 1, and the runner says which run); the summary is still written, with the evaluations the run made."""
+    bench = load_benchmark("sample_efficiency")
+    out = tmp_path / "study"
+    name = bench.run_name(ENV_ID, "her", 1)
+    study = [sys.executable, str(SCRIPT), "--env", ENV_ID, "--presets", "her", "--seeds", "1"]
+    study += ["--episodes", str(EPISODES), "--workers", "1", "--retries", "0", "--out", str(out)]
+    for item in OVERRIDES:
+        study += ["--set", item]
+    env = dict(os.environ, **{bench.KILL_ENV: f"{name}=run"})
+    result = subprocess.run(study, capture_output=True, text=True, timeout=600, env=env, check=False)
+    output = result.stdout + result.stderr
+    assert result.returncode == 1, output
+    assert f"{name}: failed after its retries" in output and "signal SIGKILL" in output
+    assert len(_commands(out / "runs" / f"{name}.log")) == 1  # not retried
+    summary = json.loads((out / f"{ENV_ID}_summary.json").read_text())
+    assert summary["presets"]["her"]["seeds"]["1"]["episodes_trained"] == 10
