@@ -68,12 +68,13 @@ def env_delta_t(env: VecEnv | None) -> float:
 
     :param env: The training VecEnv
     """
-    if env is None or not env.has_attr("dt"):
+    value = env.get_attr("dt", indices=[0])[0] if env is not None and env.has_attr("dt") else None
+    if value is None:
         raise ValueError(
-            "EnergyHerReplayBuffer needs the env's time step: the env has no attribute 'dt', so pass delta_t "
-            "(replay.ebp_delta_t)"
+            "EnergyHerReplayBuffer needs the env's time step: the env has no attribute 'dt' (or it is None), so pass "
+            "delta_t (replay.ebp_delta_t)"
         )
-    delta_t = float(env.get_attr("dt", indices=[0])[0])
+    delta_t = float(value)
     check_setting(ReplaySettings, "ebp_delta_t", delta_t)
     return delta_t
 
