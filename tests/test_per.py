@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
-from helpers import TINY_RUN_OVERRIDES, FloatBits
+from helpers import TINY_RUN_OVERRIDES, FloatBits, load_benchmark, run_benchmark_smoke
 from scipy import stats
 from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.envs import BitFlippingEnv
@@ -376,3 +376,14 @@ def test_config_builds_the_per_components_and_refuses_what_cannot_work() -> None
         make_config("her-per", "FetchPush-v4", {"replay": {"per_beta": 1.5}})
     with pytest.raises(ValueError, match="per_alpha must be > 0"):
         per_buffer(alpha=0.0)
+
+
+def test_sampling_benchmark_smoke(tmp_path: Path) -> None:
+    result = run_benchmark_smoke("bench_per_sampling.py")
+    assert "PrioritizedHerReplayBuffer sample + update" in result.stdout
+    bench = load_benchmark("bench_per_sampling")
+    figures = bench.run(episodes=20, episode_length=5, batch_size=16, repeats=3)
+    assert figures["transitions"] == 100
+    assert all(seconds > 0 for seconds in figures["median_seconds"].values())
+    bench.main(["--smoke", "--json", str(tmp_path / "out.json")])
+    assert (tmp_path / "out.json").is_file()

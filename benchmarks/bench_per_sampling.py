@@ -1,0 +1,151 @@
+"""
+Sampling cost of prioritized experience replay for HER (``PrioritizedHerReplayBuffer``) against SB3's uniform
+``HerReplayBuffer`` and the CAI buffer (rank prioritization with scores set), on full, Fetch-sized buffers.
+
+    python benchmarks/bench_per_sampling.py [--episodes 10000] [--episode-length 50] [--batch-size 256]
+        [--repeats 300] [--json out.json] [--smoke]
+
+Each buffer holds ``--episodes`` episodes of ``--episode-length`` steps with FetchPickAndPlace's observation sizes
+(25-dim observation, 3-dim goals, 4-dim actions) and sparse rewards; the PER buffer's priorities are set from random
+TD errors first (as after training) and the CAI buffer's scores with a trivial score function. Printed (and written
+with ``--json``): the median time of ``sample(batch_size)`` of each, of PER's ``update_priorities`` for one batch,
+and of a PER gradient step's buffer work (sample + update). ``--smoke`` runs a tiny version in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3 import HerReplayBuffer
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_cai import CAIHerReplayBuffer, PrioritizedHerReplayBuffer
+
+OBS_DIM, GOAL_DIM, ACT_DIM = 25, 3, 4  # FetchPickAndPlace sizes
+
+
+class FetchLikeGoalEnv(gym.Env):
+    """Only the spaces and a vectorized compute_reward (sparse -1/0, 5 cm threshold, as Fetch)."""
+
+    observation_space = spaces.Dict(
+        {
+            "observation": spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float64),
+            "achieved_goal": spaces.Box(-np.inf, np.inf, shape=(GOAL_DIM,), dtype=np.float64),
+            "desired_goal": spaces.Box(-np.inf, np.inf, shape=(GOAL_DIM,), dtype=np.float64),
+        }
+    )
+    action_space = spaces.Box(-1, 1, shape=(ACT_DIM,), dtype=np.float32)
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, _info: Any) -> np.ndarray:
+        return -(np.linalg.norm(achieved_goal - desired_goal, axis=-1) > 0.05).astype(np.float32)
+
+
+def fill(buffers: list[HerReplayBuffer], n_episodes: int, length: int, seed: int = 0) -> None:
+    """Add the same ``n_episodes`` random episodes to every buffer, step by step (their own bookkeeping runs)."""
+    rng = np.random.default_rng(seed)
+    goal = np.zeros((1, GOAL_DIM))
+    action = np.zeros((1, ACT_DIM), dtype=np.float32)
+    for _ in range(n_episodes):
+        obs_traj = rng.normal(size=(length + 1, 1, OBS_DIM))
+        ag_traj = rng.normal(scale=0.1, size=(length + 1, 1, GOAL_DIM))
+        for t in range(length):
+            obs = {"observation": obs_traj[t], "achieved_goal": ag_traj[t], "desired_goal": goal}
+            next_obs = {"observation": obs_traj[t + 1], "achieved_goal": ag_traj[t + 1], "desired_goal": goal}
+            done = np.array([t == length - 1])
+            for buffer in buffers:
+                buffer.add(obs, next_obs, action, np.array([-1.0]), done, [{}])
+
+
+def median_time(fn: Callable[[], Any], repeats: int) -> float:
+    """Median wall-clock seconds of ``repeats`` calls of ``fn`` (one untimed warm-up call first)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def run(episodes: int, episode_length: int, batch_size: int, repeats: int) -> dict[str, Any]:
+    """Build and fill the three buffers, time them; the figures in seconds by name."""
+    size = episodes * episode_length
+    space, act = FetchLikeGoalEnv.observation_space, FetchLikeGoalEnv.action_space
+    venv = DummyVecEnv([FetchLikeGoalEnv])
+    upstream = HerReplayBuffer(size, space, act, venv)
+    cai = CAIHerReplayBuffer(size, space, act, venv, prioritization="rank")
+    per = PrioritizedHerReplayBuffer(size, space, act, venv)
+    start = time.perf_counter()
+    fill([upstream, cai, per], episodes, episode_length)
+    fill_s = time.perf_counter() - start
+    weights = np.random.default_rng(1).normal(size=OBS_DIM)
+    cai.rescore(lambda obs: np.abs(obs @ weights))
+    rng = np.random.default_rng(2)
+    per.update_priorities(np.arange(size), rng.exponential(size=size))  # as after training: all priorities distinct
+    np.random.seed(0)
+    batch = per.sample(batch_size)
+    errors = rng.exponential(size=batch_size)
+
+    def per_step() -> None:
+        data = per.sample(batch_size)
+        per.update_priorities(data.cells, errors)
+
+    times = {
+        "HerReplayBuffer (uniform)": median_time(lambda: upstream.sample(batch_size), repeats),
+        "CAIHerReplayBuffer (rank, cached CDF)": median_time(lambda: cai.sample(batch_size), repeats),
+        "PrioritizedHerReplayBuffer sample": median_time(lambda: per.sample(batch_size), repeats),
+        "PrioritizedHerReplayBuffer update_priorities": median_time(
+            lambda: per.update_priorities(batch.cells, errors), repeats
+        ),
+        "PrioritizedHerReplayBuffer sample + update": median_time(per_step, repeats),
+    }
+    return {
+        "episodes": episodes,
+        "episode_length": episode_length,
+        "transitions": size,
+        "batch_size": batch_size,
+        "repeats": repeats,
+        "fill_seconds_all_three": fill_s,
+        "median_seconds": times,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command line, see the module docstring.
+
+    :param argv: Arguments (default: ``sys.argv[1:]``).
+    """
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=10_000)
+    parser.add_argument("--episode-length", type=int, default=50)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures to this file")
+    parser.add_argument("--smoke", action="store_true", help="a tiny run (100 episodes, 20 repeats) that checks it works")
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.episodes, args.repeats = 100, 20
+    result = run(args.episodes, args.episode_length, args.batch_size, args.repeats)
+    print(
+        f"sample(batch_size={result['batch_size']}) on {result['episodes']} episodes ({result['transitions']} "
+        f"transitions), median of {result['repeats']} calls (filling the three buffers took "
+        f"{result['fill_seconds_all_three']:.1f} s):"
+    )
+    upstream = result["median_seconds"]["HerReplayBuffer (uniform)"]
+    for name, seconds in result["median_seconds"].items():
+        print(f"  {name:<48s} {seconds * 1e3:8.3f} ms  ({seconds / upstream:5.2f}x uniform)")
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"written to {args.json}")
+
+
+if __name__ == "__main__":
+    main()
