@@ -288,17 +288,20 @@ def _kill_hook(name: str, runs_dir: Path) -> str | None:
 
 def _wait(child: subprocess.Popen[bytes], kill: str | None, run_dir: Path, before: int) -> int:
     """Wait for the training process; with the :data:`KILL_ENV` hook, kill as it says once a checkpoint newer than
-    ``before`` is in place."""
-    while kill is not None:
+    ``before`` is in place.
+
+    The wait polls: ``ray.cancel`` interrupts a task with an exception raised between two Python instructions, which
+    a blocking ``waitpid`` would never reach.
+    """
+    while True:
         try:
-            return child.wait(timeout=0.05)
+            return child.wait(timeout=0.05 if kill is not None else 1.0)
         except subprocess.TimeoutExpired:
             pass
-        if _checkpoint_episode(run_dir) > before:
+        if kill is not None and _checkpoint_episode(run_dir) > before:
             (run_dir.parent / f"{run_dir.name}.killed").write_text(kill)
             os.kill(os.getpid() if kill == "task" else child.pid, signal.SIGKILL)
             kill = None
-    return child.wait()
 
 
 def claim_run(lock: Path) -> str | None:
@@ -445,22 +448,30 @@ def _run_on_ray(jobs: list[Job], episodes: int, runs_dir: Path, overrides: list[
             print(f"\ninterrupted: {len(pending)} runs write a checkpoint and stop (Ctrl-C again: at once)", flush=True)
             for ref in pending:
                 ray.cancel(ref)
-            for ref in pending:
-                codes[ref] = _task_code(ray, ref, names[ref])
-            raise
+            try:
+                for ref in pending:
+                    codes[ref] = _task_code(ray, ref, names[ref])
+            except KeyboardInterrupt:  # again: Ray's shutdown below kills the tasks, and their runs with them
+                print("stopped at once: the runs resume from their last regular checkpoints", flush=True)
+                codes.update({ref: INTERRUPTED for ref in pending if ref not in codes})
     finally:
         study_file.unlink(missing_ok=True)
         ray.shutdown()
     return [codes[ref] for ref in refs]
 
 
+#: The exit code of a run whose task the study cancelled (Ctrl-C), and of the study then: the shell's for SIGINT.
+INTERRUPTED = 128 + signal.SIGINT
+
+
 def _task_code(ray: Any, ref: Any, name: str) -> int:
-    """A finished task's exit code; a task that failed for good (its retries spent, or cancelled) counts as 1."""
+    """A finished task's exit code: :data:`INTERRUPTED` when it was cancelled, 1 when it failed for good (its retries
+    spent)."""
     try:
         code = int(ray.get(ref))
     except ray.exceptions.TaskCancelledError:
-        print(f"{name}: cancelled (resumes from its checkpoint at the next start)", flush=True)
-        return 1
+        print(f"{name}: stopped (resumes from its checkpoint at the next start)", flush=True)
+        return INTERRUPTED
     except ray.exceptions.RayError as error:
         print(f"{name}: failed after its retries: {str(error).strip().splitlines()[-1]}", flush=True)
         return 1
@@ -705,15 +716,18 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"arm names must be unique, got {names}")
     envs = list(dict.fromkeys(args.env))
     jobs = [Job(env_id, arm, seed) for env_id in envs for seed in args.seeds for arm in arms]
-    failed = False
+    failed = interrupted = False
     if not args.summarize_only:
         start = time.time()
         options = RayOptions(args.address, args.workers, args.threads, args.retries)
         codes = run_study(jobs, args.episodes, runs_dir, overrides, options)
         print(f"{len(jobs)} runs, exit codes {codes}, {time.time() - start:.0f} s")
-        failed = any(codes)
+        interrupted = INTERRUPTED in codes
+        failed = any(code not in (0, INTERRUPTED) for code in codes)
         if failed:
             print(f"some runs failed: see the logs in {runs_dir}; the exit status says so", file=sys.stderr)
+        if interrupted:
+            print("the study was interrupted: start the same command again to resume it", file=sys.stderr)
     errors = []
     for env_id in envs:
         summary_arms, summary_seeds = study_arms_and_seeds(env_id, names, args.seeds, runs_dir)
@@ -727,7 +741,7 @@ def main(argv: list[str] | None = None) -> int:
         print(summary_markdown(summary))
     if errors:
         raise SystemExit("\n".join(errors))
-    return 1 if failed else 0
+    return 1 if failed else INTERRUPTED if interrupted else 0
 
 
 if __name__ == "__main__":

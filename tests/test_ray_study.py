@@ -1,18 +1,24 @@
 """Studies on Ray (benchmarks/sample_efficiency.py): a local Ray instance on 2 CPUs runs tiny runs as tasks, kills
 two of them after their first checkpoint (the task's own process, as a lost node or a killed worker; the training
-process, as the OOM killer), and the retried tasks resume the runs to exactly what uninterrupted runs give."""
+process, as the OOM killer), and the retried tasks resume the runs to exactly what uninterrupted runs give; a run
+killed with no retries left fails the study; a study that joins a running Ray instance (``--address``) stops on
+Ctrl-C with a checkpoint of every run and resumes when started again."""
 
 import csv
 import io
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import ray  # noqa: F401  (the tests extra has Ray: this module must fail, not skip, without it)
+import ray  # (the tests extra has Ray: this module must fail, not skip, without it)
 import torch as th
 from helpers import BENCHMARKS, TINY_RUN_OVERRIDES, load_benchmark
 
@@ -111,3 +117,54 @@ def test_a_run_killed_for_good_fails_the_study_and_is_summarized_as_far_as_it_go
     assert len(_commands(out / "runs" / f"{name}.log")) == 1  # not retried
     summary = json.loads((out / f"{ENV_ID}_summary.json").read_text())
     assert summary["presets"]["her"]["seeds"]["1"]["episodes_trained"] == 10
+
+
+@pytest.fixture(scope="module")
+def ray_cluster() -> Iterator[str]:
+    """A Ray instance of this test process with 1 CPU, which a study joins with ``--address`` as it would a cluster."""
+    context = ray.init(num_cpus=1, include_dashboard=False)
+    try:
+        yield context.address_info["gcs_address"]
+    finally:
+        ray.shutdown()
+
+
+def test_ctrl_c_stops_a_study_on_a_cluster_with_a_checkpoint_of_every_run_and_the_same_command_resumes_it(
+    tmp_path: Path, ray_cluster: str
+) -> None:
+    """SIGINT to the study's process group (a Ctrl-C in its terminal) of a study on an existing Ray instance: the runs
+    finish their episode and write a checkpoint (none is due otherwise), the study exits with 130; started again, it
+    resumes them."""
+    bench = load_benchmark("sample_efficiency")
+    out = tmp_path / "study"
+    name = bench.run_name(ENV_ID, "her", 0)
+    log = out / "runs" / f"{name}.log"
+    study = [sys.executable, str(SCRIPT), "--env", ENV_ID, "--presets", "her", "--seeds", "0"]
+    study += ["--address", ray_cluster, "--out", str(out)]
+    for item in [*OVERRIDES, "checkpoint.every_episodes=100000"]:
+        study += ["--set", item]
+    process = subprocess.Popen(
+        [*study, "--episodes", "100000"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not (log.is_file() and "episode 10:" in log.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        os.killpg(process.pid, signal.SIGINT)
+        output, _ = process.communicate(timeout=300)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    assert process.returncode == 130, output
+    assert f"{name}: stopped (resumes from its checkpoint at the next start)" in output
+    stopped = re.findall(r"SIGTERM: stopped after episode (\d+) with a checkpoint", log.read_text())
+    assert len(stopped) == 1, log.read_text()
+    episode = int(stopped[0])
+    state = json.loads((out / "runs" / name / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == episode >= 10
+    again = subprocess.run([*study, "--episodes", str(episode + 5)], capture_output=True, text=True, timeout=300, check=False)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert _commands(log)[-1] == f"sb3-cai train --no-progress-bar --resume {out / 'runs' / name} --episodes {episode + 5}"
+    state = json.loads((out / "runs" / name / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == episode + 5
