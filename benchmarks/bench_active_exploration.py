@@ -2,7 +2,7 @@
 
 Active exploration (``cai.active``) scores K = 32 candidate actions for the current state of every env at each step
 where it acts (with probability ε = 0.3): one tiny batch through the forward model. This prints, side by side in one
-process (medians of ``--repeats`` calls, torch on one thread):
+process (medians of ``--repeats`` calls of the CPU time they take, torch on one thread):
 
 - ``env_step``: one ``step()`` of the env (FetchPickAndPlace-v4 by default: 20 MuJoCo substeps);
 - ``active_decision``: :meth:`~sb3_cai.callbacks.ActiveExplorationCallback.select_active` for ``n_envs`` states
@@ -35,14 +35,16 @@ from sb3_cai.training import ensure_env_registered
 
 
 def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 20) -> float:
-    """Median wall clock of ``fn()`` over ``repeats`` calls, after ``warmup`` calls."""
+    """Median CPU time of the calling thread per ``fn()`` over ``repeats`` calls, after ``warmup`` calls: with torch on
+    one thread the whole call runs in it, and CPU time, unlike wall clock, does not count the time other processes
+    on the machine held the core."""
     for _ in range(warmup):
         fn()
     times = np.empty(repeats)
     for i in range(repeats):
-        start = time.perf_counter()
+        start = time.thread_time()
         fn()
-        times[i] = time.perf_counter() - start
+        times[i] = time.thread_time() - start
     return float(np.median(times))
 
 
