@@ -87,12 +87,11 @@ class SegmentTree:
         nodes = indices[last] + self.size
         self.tree[nodes] = values[last]
         combine = np.add if self.op == "sum" else np.minimum
-        nodes = np.unique(nodes >> 1)
+        # All changed leaves are on one level, so are their ancestors; a repeated ancestor gets the same value twice.
+        nodes >>= 1
         while nodes[0] >= 1:
             self.tree[nodes] = combine(self.tree[2 * nodes], self.tree[2 * nodes + 1])
-            if nodes[0] == 1:
-                break
-            nodes = np.unique(nodes >> 1)
+            nodes >>= 1
 
     def find_prefix(self, mass: np.ndarray) -> np.ndarray:
         """
