@@ -56,3 +56,35 @@ def test_runs_that_never_overlap_raise(tmp_path: Path) -> None:
     write_run(tmp_path / "c", [(0.0, 0.0)])
     with pytest.raises(ValueError, match="at least two evaluations"):
         bench.compare([tmp_path / "a", tmp_path / "c"])
+
+
+def test_cpu_seconds_per_episode_count_the_worker_and_survive_a_resume(tmp_path: Path) -> None:
+    """Main-process CPU from the cumulative ``eval/process_cpu_seconds`` (which a resumed run starts again), plus the
+    CPU seconds of the pipelined rounds' worker that took effect inside the window."""
+    bench = load_benchmark("side_by_side")
+    write_run(tmp_path / "her", [(100.0 * i, 100.0 * i) for i in range(11)])  # 1 episode / s from t = 0 to 1,000
+    writer = SummaryWriter(str(tmp_path / "her" / "tb" / "run_2"))
+    for i in range(11):  # 0.5 CPU s per wall s
+        writer.add_scalar("eval/process_cpu_seconds", 50.0 * i, walltime=T0 + 100.0 * i)
+    writer.close()
+    write_run(tmp_path / "cai", [(100.0 * i, 50.0 * i) for i in range(11)])  # 0.5 episodes / s
+    writer = SummaryWriter(str(tmp_path / "cai" / "tb" / "run_2"))
+    # 0.8 CPU s per wall s; the process restarts at t = 600 (a resume): its count starts from 0 again.
+    for i in range(11):
+        writer.add_scalar("eval/process_cpu_seconds", 80.0 * i if i <= 5 else 80.0 * (i - 6), walltime=T0 + 100.0 * i)
+    for offset, cpu in ((150.0, 40.0), (550.0, 60.0), (1500.0, 99.0)):  # the last one is after the window
+        writer.add_scalar("cai/worker_cpu_seconds", cpu, walltime=T0 + offset)
+        writer.add_scalar("cai/wait_seconds", cpu / 10, walltime=T0 + offset)
+        for tag in ("cai/train_seconds", "cai/rescore_seconds", "cai/n_batches"):
+            writer.add_scalar(tag, 1.0, walltime=T0 + offset)
+    writer.close()
+    result = bench.compare([tmp_path / "her", tmp_path / "cai"])
+    her, cai = result["runs"]["her"], result["runs"]["cai"]
+    assert her["cpu_seconds_per_episode"] == pytest.approx(500.0 / 1000.0)
+    assert her["worker_cpu_seconds_per_episode"] == 0.0
+    # Main: 80 CPU s per 100 s except across the restart (600 -> 0 between t = 500 and 600): 9 × 80 = 720 s, plus
+    # the worker's 100 s, over 500 episodes.
+    assert cai["cpu_seconds_per_episode"] == pytest.approx((720.0 + 100.0) / 500.0)
+    assert cai["worker_cpu_seconds_per_episode"] == pytest.approx(100.0 / 500.0)
+    assert cai["wait_seconds_per_episode"] == pytest.approx(10.0 / 500.0)
+    assert "1.640 (0.200)" in bench.format_table(result)
