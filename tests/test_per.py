@@ -387,3 +387,49 @@ def test_sampling_benchmark_smoke(tmp_path: Path) -> None:
     assert all(seconds > 0 for seconds in figures["median_seconds"].values())
     bench.main(["--smoke", "--json", str(tmp_path / "out.json")])
     assert (tmp_path / "out.json").is_file()
+
+
+def test_signature_defaults_come_from_the_schema() -> None:
+    import inspect
+
+    from sb3_cai.config import DEFAULTS
+    from sb3_cai.ebp import EnergyHerReplayBuffer
+
+    replay = DEFAULTS["replay"]
+    per = inspect.signature(PrioritizedHerReplayBuffer).parameters
+    ebp = inspect.signature(EnergyHerReplayBuffer).parameters
+    pairs = [(per, "alpha", "per_alpha"), (per, "beta", "per_beta"), (per, "beta_episodes", "per_beta_episodes")]
+    pairs += [(per, "eps", "per_eps"), (ebp, "clip_energy", "ebp_clip"), (ebp, "delta_t", "ebp_delta_t")]
+    pairs += [(ebp, "g", "ebp_g"), (ebp, "mass", "ebp_mass")]
+    for parameters, name, key in pairs:
+        assert parameters[name].default == replay[key], name
+    assert (replay["per_alpha"], replay["per_beta"], replay["per_beta_episodes"]) == (0.6, 0.4, 20_000)  # Table S5
+
+
+def test_learning_with_two_envs() -> None:
+    """SB3's learn loop with two envs (DummyVecEnv: a SubprocVecEnv run takes minutes on a loaded CPU)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    agent = PrioritizedDDPG(
+        "MultiInputPolicy",
+        DummyVecEnv([bit_env, bit_env]),
+        replay_buffer_class=PrioritizedHerReplayBuffer,
+        replay_buffer_kwargs={"n_sampled_goal": 4},
+        learning_starts=40,
+        batch_size=32,
+        gradient_steps=4,
+        train_freq=(4, "step"),
+        policy_kwargs={"net_arch": [16, 16]},
+        seed=0,
+        device="cpu",
+    )
+    agent.learn(200)
+    buffer = agent.replay_buffer
+    assert buffer.n_envs == 2
+    valid = buffer.ep_length > 0
+    assert valid[:, 0].any() and valid[:, 1].any()
+    assert buffer.n_finished_episodes == int(buffer.dones[: buffer.pos].sum())
+    np.testing.assert_array_equal(buffer.sampling_probabilities() > 0, valid)
+    assert np.unique(buffer.priorities[valid]).size > 10  # TD errors of both envs' cells were written back
+    for env_idx in (0, 1):
+        assert np.unique(buffer.priorities[valid[:, env_idx], env_idx]).size > 5
