@@ -5,6 +5,10 @@ The CAI paper's DDPG + HER (supplementary Table S3, the reference implementation
 ``[−1/(1−γ), 0]`` (``[−50, 0]`` at γ = 0.98: the range of returns of a sparse −1/0 reward). Everything else — one
 critic, no target-policy smoothing, Polyak averaging after every gradient step — is SB3's DDPG, and with both options
 off :class:`RegularizedDDPG` trains exactly like :class:`stable_baselines3.DDPG` (tested bit for bit).
+
+Both terms are overrides of hooks of :class:`HookedTD3`, SB3's TD3/DDPG update loop (copied once, here) with the TD
+target, the critic loss and the actor loss as methods; prioritized replay (:mod:`sb3_cai.per`) overrides the critic
+loss hook the same way.
 """
 
 import math
