@@ -22,8 +22,8 @@ subprocess, which dies with its task. By default the study starts a local Ray in
 one machine, ``ray start --address HEAD:6379`` on the others): ``OUT`` must then be on a filesystem every machine
 sees at the same path, since the runs write their checkpoints and results there (docs/studies.md). A task that dies
 (a lost node, a killed worker, a training process killed or stopped by SIGTERM) is started again, up to
-``--retries`` times, and resumes the run from its last checkpoint. Ctrl-C stops the study: every run finishes its
-episode and writes a checkpoint first (Ctrl-C again: at once).
+``--retries`` times, and resumes the run from its last checkpoint. Ctrl-C (or SIGTERM to the runner) stops the
+study: every run finishes its episode and writes a checkpoint first (Ctrl-C again: at once); the exit status is 130.
 
 A variant of a preset is an arm of its own, with a name, a preset and overrides, e.g.
 ``--arm cai-prio-a0.5 cai-prio cai.alpha=0.5`` (run directories ``<ENV>_cai-prio-a0.5_s<SEED>``); arms are compared
@@ -439,6 +439,9 @@ def _run_on_ray(jobs: list[Job], episodes: int, runs_dir: Path, overrides: list[
     names = {ref: job.name for ref, job in zip(refs, jobs, strict=True)}
     codes: dict[Any, int] = {}
     pending = list(refs)
+    # SIGTERM (a batch system ending the driver's job, `timeout`) stops the study as Ctrl-C does: Python's default
+    # would end the driver at once, the local Ray instance with it, and the runs without a checkpoint.
+    previous = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     try:
         try:
             while pending:
@@ -455,9 +458,14 @@ def _run_on_ray(jobs: list[Job], episodes: int, runs_dir: Path, overrides: list[
                 print("stopped at once: the runs resume from their last regular checkpoints", flush=True)
                 codes.update({ref: INTERRUPTED for ref in pending if ref not in codes})
     finally:
+        signal.signal(signal.SIGTERM, previous)
         study_file.unlink(missing_ok=True)
         ray.shutdown()
     return [codes[ref] for ref in refs]
+
+
+def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 #: The exit code of a run whose task the study cancelled (Ctrl-C), and of the study then: the shell's for SIGINT.
