@@ -438,8 +438,9 @@ class CAIModelTrainingCallback(BaseCallback):
             delta=replay_delta(buffer, self._worker.mirror_id),
         )
         self._worker.submit(request)
+        newest_id = int(table.episode_ids[-1]) if n_table else -1
         self.pending_round = PendingRound(
-            self.n_episodes, self.n_episodes + self.round_lag, full, before, generator_state(rng)
+            self.n_episodes, self.n_episodes + self.round_lag, newest_id, full, before, generator_state(rng)
         )
 
     def _collect(self) -> float:
@@ -474,11 +475,15 @@ class CAIModelTrainingCallback(BaseCallback):
         n_rescored = 0
         if result.did_rescore:
             rescored = result.rescored
-            # Episodes finished since the round started keep the scores they got when stored, from the model then in
-            # effect, until the next round rescores them: rescoring them here would put the work back on the agent.
             n_rescored = buffer.store_scores(
                 rescored["start_rows"], rescored["env_indices"], rescored["lengths"], rescored["episode_ids"], result.scores
             )
+            # Episodes finished since the round started were scored with the old model: rescore them with the new one.
+            # Left with the old scores they would rank apart from the rest (a newer model scores higher as it learns)
+            # and the newest data would be sampled too little until the next round.
+            newer = int(np.count_nonzero(buffer.episode_scores().episode_ids > pending.newest_id))
+            if newer > 0:
+                n_rescored += buffer.rescore(self.scorer, newest_episodes=newer)
             if pending.full:
                 self.last_full_rescore_episodes = pending.submitted_episodes
         elif generator_state(self.scorer.rng) == pending.scorer_state_after:

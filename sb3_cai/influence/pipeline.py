@@ -283,6 +283,7 @@ class PendingRound:
 
     :param submitted_episodes: finished episodes when the round started
     :param due_episodes: finished episodes at which it takes effect
+    :param newest_id: finishing number of the newest episode the round saw (-1: none)
     :param full: whether it rescored the whole buffer (else the newest episodes)
     :param scorer_state_before: the scorer's generator where the rescoring draws start
     :param scorer_state_after: the scorer's generator after the main process skipped those draws
@@ -291,6 +292,7 @@ class PendingRound:
 
     submitted_episodes: int
     due_episodes: int
+    newest_id: int
     full: bool
     scorer_state_before: dict[str, Any]
     scorer_state_after: dict[str, Any]
@@ -302,7 +304,7 @@ class PendingRound:
         result = self.result.to_state()
         result["trainer_rng_states"] = json.dumps(result["trainer_rng_states"])
         return {
-            "episodes": [self.submitted_episodes, self.due_episodes],
+            "episodes": [self.submitted_episodes, self.due_episodes, self.newest_id],
             "full": self.full,
             "scorer_states": json.dumps([self.scorer_state_before, self.scorer_state_after]),
             "result": result,
@@ -311,11 +313,11 @@ class PendingRound:
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> "PendingRound":
         """:param state: the output of :meth:`to_state`"""
-        submitted, due = (int(value) for value in state["episodes"])
+        submitted, due, newest = (int(value) for value in state["episodes"])
         before, after = json.loads(state["scorer_states"])
         result = dict(state["result"])
         result["trainer_rng_states"] = json.loads(result["trainer_rng_states"])
-        return cls(submitted, due, bool(state["full"]), before, after, RoundResult.from_state(result))
+        return cls(submitted, due, newest, bool(state["full"]), before, after, RoundResult.from_state(result))
 
 
 def to_cpu(value: Any) -> Any:
