@@ -43,6 +43,7 @@ class FetchLikeGoalEnv(gym.Env):
 
 
 def fill(buffer: HerReplayBuffer, n_episodes: int, length: int, seed: int = 0) -> None:
+    """Add ``n_episodes`` random episodes to ``buffer``, step by step (its own bookkeeping runs); one seed, one data."""
     rng = np.random.default_rng(seed)
     goal = np.zeros((1, GOAL_DIM))
     action = np.zeros((1, ACT_DIM), dtype=np.float32)
@@ -56,7 +57,10 @@ def fill(buffer: HerReplayBuffer, n_episodes: int, length: int, seed: int = 0) -
             buffer.add(obs, next_obs, action, np.array([-1.0]), done, [{}])
 
 
-def median_time(fn: Callable[[], Any], repeats: int) -> float:
+def median_time(fn: Callable[[], Any], repeats: int, warmup: int = 0) -> float:
+    """Median wall-clock seconds of ``repeats`` calls of ``fn``, after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()

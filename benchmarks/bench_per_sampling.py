@@ -17,62 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
+from bench_buffer_sampling import OBS_DIM, FetchLikeGoalEnv, fill, median_time
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_cai import CAIHerReplayBuffer, PrioritizedHerReplayBuffer
-
-OBS_DIM, GOAL_DIM, ACT_DIM = 25, 3, 4  # FetchPickAndPlace sizes
-
-
-class FetchLikeGoalEnv(gym.Env):
-    """Only the spaces and a vectorized compute_reward (sparse -1/0, 5 cm threshold, as Fetch)."""
-
-    observation_space = spaces.Dict(
-        {
-            "observation": spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float64),
-            "achieved_goal": spaces.Box(-np.inf, np.inf, shape=(GOAL_DIM,), dtype=np.float64),
-            "desired_goal": spaces.Box(-np.inf, np.inf, shape=(GOAL_DIM,), dtype=np.float64),
-        }
-    )
-    action_space = spaces.Box(-1, 1, shape=(ACT_DIM,), dtype=np.float32)
-
-    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, _info: Any) -> np.ndarray:
-        return -(np.linalg.norm(achieved_goal - desired_goal, axis=-1) > 0.05).astype(np.float32)
-
-
-def fill(buffers: list[HerReplayBuffer], n_episodes: int, length: int, seed: int = 0) -> None:
-    """Add the same ``n_episodes`` random episodes to every buffer, step by step (their own bookkeeping runs)."""
-    rng = np.random.default_rng(seed)
-    goal = np.zeros((1, GOAL_DIM))
-    action = np.zeros((1, ACT_DIM), dtype=np.float32)
-    for _ in range(n_episodes):
-        obs_traj = rng.normal(size=(length + 1, 1, OBS_DIM))
-        ag_traj = rng.normal(scale=0.1, size=(length + 1, 1, GOAL_DIM))
-        for t in range(length):
-            obs = {"observation": obs_traj[t], "achieved_goal": ag_traj[t], "desired_goal": goal}
-            next_obs = {"observation": obs_traj[t + 1], "achieved_goal": ag_traj[t + 1], "desired_goal": goal}
-            done = np.array([t == length - 1])
-            for buffer in buffers:
-                buffer.add(obs, next_obs, action, np.array([-1.0]), done, [{}])
-
-
-def median_time(fn: Callable[[], Any], repeats: int) -> float:
-    """Median wall-clock seconds of ``repeats`` calls of ``fn`` (one untimed warm-up call first)."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def run(episodes: int, episode_length: int, batch_size: int, repeats: int) -> dict[str, Any]:
@@ -84,7 +37,8 @@ def run(episodes: int, episode_length: int, batch_size: int, repeats: int) -> di
     cai = CAIHerReplayBuffer(size, space, act, venv, prioritization="rank")
     per = PrioritizedHerReplayBuffer(size, space, act, venv)
     start = time.perf_counter()
-    fill([upstream, cai, per], episodes, episode_length)
+    for buffer in (upstream, cai, per):
+        fill(buffer, episodes, episode_length)  # the same seed: the same episodes in each
     fill_s = time.perf_counter() - start
     weights = np.random.default_rng(1).normal(size=OBS_DIM)
     cai.rescore(lambda obs: np.abs(obs @ weights))
@@ -99,13 +53,13 @@ def run(episodes: int, episode_length: int, batch_size: int, repeats: int) -> di
         per.update_priorities(data.cells, errors)
 
     times = {
-        "HerReplayBuffer (uniform)": median_time(lambda: upstream.sample(batch_size), repeats),
-        "CAIHerReplayBuffer (rank, cached CDF)": median_time(lambda: cai.sample(batch_size), repeats),
-        "PrioritizedHerReplayBuffer sample": median_time(lambda: per.sample(batch_size), repeats),
+        "HerReplayBuffer (uniform)": median_time(lambda: upstream.sample(batch_size), repeats, warmup=1),
+        "CAIHerReplayBuffer (rank, cached CDF)": median_time(lambda: cai.sample(batch_size), repeats, warmup=1),
+        "PrioritizedHerReplayBuffer sample": median_time(lambda: per.sample(batch_size), repeats, warmup=1),
         "PrioritizedHerReplayBuffer update_priorities": median_time(
-            lambda: per.update_priorities(batch.cells, errors), repeats
+            lambda: per.update_priorities(batch.cells, errors), repeats, warmup=1
         ),
-        "PrioritizedHerReplayBuffer sample + update": median_time(per_step, repeats),
+        "PrioritizedHerReplayBuffer sample + update": median_time(per_step, repeats, warmup=1),
     }
     return {
         "episodes": episodes,
