@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -74,6 +75,42 @@ class FloatBits(gym.ObservationWrapper):
 
     def observation(self, observation: dict) -> dict:
         return {key: np.asarray(value, dtype=np.float32) for key, value in observation.items()}
+
+
+def bit_env() -> FloatBits:
+    """A 4-bit continuous BitFlippingEnv with float observations (episodes of 4 steps)."""
+    from stable_baselines3.common.envs import BitFlippingEnv
+
+    return FloatBits(BitFlippingEnv(n_bits=4, continuous=True, max_steps=4))
+
+
+def make_bit_flipping_agent(cls: type, buffer_cls: type | None = None, seed: int = 0, **kwargs: Any) -> Any:
+    """A small HER agent of ``cls`` (DDPG, TD3, SAC or a subclass) on :func:`bit_env`: 40 warm-up steps, 4 updates of
+    32 per episode, 16 × 16 networks (SAC keeps its default ones).
+
+    :param cls: the algorithm
+    :param buffer_cls: the replay buffer class (``None``: SB3's ``HerReplayBuffer``)
+    :param seed: the agent's seed
+    :param kwargs: further keyword arguments of ``cls``
+    """
+    from stable_baselines3 import SAC, HerReplayBuffer
+
+    extra = {} if issubclass(cls, SAC) else {"policy_kwargs": {"net_arch": [16, 16]}}
+    return cls(
+        "MultiInputPolicy",
+        bit_env(),
+        replay_buffer_class=HerReplayBuffer if buffer_cls is None else buffer_cls,
+        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
+        learning_starts=40,
+        batch_size=32,
+        gradient_steps=4,
+        train_freq=(1, "episode"),
+        gamma=0.9,
+        seed=seed,
+        device="cpu",
+        **extra,
+        **kwargs,
+    )
 
 
 def rewrite_part(checkpoint: Path, name: str, content: bytes | None) -> None:

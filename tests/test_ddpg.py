@@ -6,9 +6,9 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
-from helpers import TINY_RUN_OVERRIDES, FloatBits
-from stable_baselines3 import DDPG, HerReplayBuffer
-from stable_baselines3.common.envs import BitFlippingEnv
+from helpers import TINY_RUN_OVERRIDES, bit_env
+from helpers import make_bit_flipping_agent as make_agent
+from stable_baselines3 import DDPG
 from stable_baselines3.common.save_util import load_from_zip_file
 
 import sb3_cai
@@ -17,28 +17,6 @@ from sb3_cai.components import q_target_clip_bounds, uses_regularized_ddpg
 from sb3_cai.config import ConfigError, parse_overrides
 from sb3_cai.ddpg import RegularizedDDPG, sparse_return_bounds
 from sb3_cai.presets import make_config
-
-
-def bit_env() -> FloatBits:
-    return FloatBits(BitFlippingEnv(n_bits=4, continuous=True, max_steps=4))
-
-
-def make_agent(cls: type[DDPG], seed: int = 0, **kwargs: Any) -> DDPG:
-    return cls(
-        "MultiInputPolicy",
-        bit_env(),
-        replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
-        learning_starts=40,
-        batch_size=32,
-        gradient_steps=4,
-        train_freq=(1, "episode"),
-        policy_kwargs={"net_arch": [16, 16]},
-        gamma=0.9,
-        seed=seed,
-        device="cpu",
-        **kwargs,
-    )
 
 
 def parameters(agent: DDPG) -> dict[str, th.Tensor]:

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
-from helpers import TINY_RUN_OVERRIDES, FloatBits, load_benchmark, run_benchmark_smoke
+from helpers import TINY_RUN_OVERRIDES, bit_env, load_benchmark, run_benchmark_smoke
+from helpers import make_bit_flipping_agent as make_agent
 from scipy import stats
-from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
-from stable_baselines3.common.envs import BitFlippingEnv
+from stable_baselines3 import DDPG, SAC, TD3
 from test_buffers import Filler, make_buffer
 
 import envs  # noqa: F401  (registers OneDSlide-v0)
@@ -237,29 +237,6 @@ def test_pickle_keeps_the_priorities() -> None:
 
 
 # --------------------------------------------------------------------------------------------- the algorithms
-
-
-def bit_env() -> FloatBits:
-    return FloatBits(BitFlippingEnv(n_bits=4, continuous=True, max_steps=4))
-
-
-def make_agent(cls: type, buffer_cls: type = HerReplayBuffer, seed: int = 0, **kwargs: Any) -> Any:
-    extra = {} if cls in (SAC, PrioritizedSAC) else {"policy_kwargs": {"net_arch": [16, 16]}}
-    return cls(
-        "MultiInputPolicy",
-        bit_env(),
-        replay_buffer_class=buffer_cls,
-        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
-        learning_starts=40,
-        batch_size=32,
-        gradient_steps=4,
-        train_freq=(1, "episode"),
-        gamma=0.9,
-        seed=seed,
-        device="cpu",
-        **extra,
-        **kwargs,
-    )
 
 
 @pytest.mark.parametrize(("per_cls", "sb3_cls"), [(PrioritizedDDPG, DDPG), (PrioritizedTD3, TD3), (PrioritizedSAC, SAC)])
