@@ -31,7 +31,7 @@ from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.config import CAISettings, check_exploration_probabilities, check_round_lag, check_setting
 from sb3_cai.exploration import SampleActionHook
 from sb3_cai.influence.model import CAIModel
-from sb3_cai.influence.pipeline import PendingRound, RoundRequest, RoundWorker, replay_delta, scorer_replica_kwargs, to_cpu
+from sb3_cai.influence.pipeline import PendingRound, RoundRequest, RoundWorker, replay_delta, to_cpu
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.random_state import generator_state, own_generator, set_generator_state
@@ -431,7 +431,7 @@ class CAIModelTrainingCallback(BaseCallback):
             settings=self.round_settings,
             rescore_first=first,
             skip_rescore_if_unchanged=not first_round,
-            scorer_kwargs=scorer_replica_kwargs(self.scorer),
+            scorer_kwargs=self.scorer.replica_kwargs(),
             scorer_rng_state=before,
             score_batch_size=buffer.score_batch_size,
             device=str(self.trainer.device),

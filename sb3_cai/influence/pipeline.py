@@ -30,12 +30,13 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 
+from sb3_cai.buffers import call_score_fn
 from sb3_cai.episodes import EpisodeTable, episode_cells
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
+from sb3_cai.random_state import set_generator_state
 
 __all__ = [
     "PendingRound",
@@ -47,9 +48,6 @@ __all__ = [
     "replay_delta",
     "run_round",
 ]
-
-# What model training reads of the buffer, as (buffer attribute, key) pairs; "actions" has no key.
-_FIELDS = (("observations", "observation"), ("observations", "achieved_goal"), ("next_observations", "achieved_goal"))
 
 
 @dataclass
@@ -338,9 +336,6 @@ def run_round(request: RoundRequest, mirror: ReplayMirror) -> RoundResult:
     :param request: the round
     :param mirror: the worker's mirror (updated with the request's delta here)
     """
-    from sb3_cai.buffers import call_score_fn
-    from sb3_cai.random_state import set_generator_state
-
     cpu_start = time.process_time()
     mirror.update(request.delta)
     model = CAIModel.from_kwargs(request.model_kwargs)
@@ -485,18 +480,3 @@ class RoundWorker:
                 self._process.join()
         self._connection.close()
         self._in_flight = False
-
-
-def scorer_replica_kwargs(scorer: CAIScorer) -> dict[str, Any]:
-    """The arguments that rebuild ``scorer`` over another copy of its model (without its seed and threads).
-
-    :param scorer: the main process's scorer
-    """
-    box = scorer.action_space
-    return {
-        "action_space": spaces.Box(box.low, box.high, shape=box.shape, dtype=box.dtype),
-        "n_actions": scorer.n_actions,
-        "approx": scorer.approx,
-        "chunk_size": scorer.chunk_size,
-        "device": str(scorer.device),
-    }

@@ -1,6 +1,7 @@
 """From raw observations to CAI scores: sample actions, query the forward model in one batched pass, estimate the KL."""
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -157,6 +158,17 @@ class CAIScorer:
         if self._n_threads is not None:
             return self._n_threads
         return th.get_num_threads() if isinstance(self.model, CAIModel) else 1
+
+    def replica_kwargs(self) -> dict[str, Any]:
+        """The arguments that build an equal scorer over a copy of the model (a pipelined round's worker does), without
+        the seed and the threads: ``action_space``, ``n_actions``, ``approx``, the resolved ``chunk_size`` and ``device``."""
+        return {
+            "action_space": self.action_space,
+            "n_actions": self.n_actions,
+            "approx": self.approx,
+            "chunk_size": self.chunk_size,
+            "device": str(self.device),
+        }
 
     def sample_actions(self, n_states: int) -> np.ndarray:
         """
