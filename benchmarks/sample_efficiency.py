@@ -38,6 +38,13 @@ written). When no run of an env has an evaluation yet, that env is not summarize
 and leaves its summary files in ``OUT`` as they are (with ``--summarize-only`` too, so that a wrong ``--out`` cannot
 overwrite a study's summary with an empty one).
 
+``--compare STUDY_DIR ARM ...`` puts arms of another study into the summary beside this study's, read from that
+study's folder (nothing of them is run or copied), first in the tables and the plot, so the first compared arm is the
+baseline of the ratios: e.g. the replay baselines against the HER and CAI runs of the main FetchPickAndPlace study::
+
+    python benchmarks/sample_efficiency.py --env FetchPickAndPlace-v4 --presets her-ebp her-per --summarize-only \
+        --out results/replay_baselines_pickandplace --compare results/sample_efficiency_pickandplace her cai-prio-es
+
 ``--smoke`` runs a tiny version in about a minute (used by the test suite).
 """
 
@@ -134,6 +141,34 @@ def parse_arm(values: list[str]) -> tuple[str, str, list[str]]:
     if len(values) < 2 or any("=" not in item for item in values[2:]) or "=" in values[0] or "/" in values[0]:
         raise SystemExit(f"--arm takes NAME PRESET [KEY=VALUE ...] with a plain NAME; got {' '.join(values)!r}")
     return values[0], values[1], list(values[2:])
+
+
+def compared_arms(env_id: str, compare: list[list[str]], names: list[str]) -> tuple[list[str], list[int], dict[str, Path]]:
+    """The arms that ``--compare STUDY ARM ...`` takes from other studies' folders, for the summary only.
+
+    :param env_id: Gymnasium id.
+    :param compare: The words after each ``--compare``: a study folder (the ``--out`` of another study), then arms.
+    :param names: The arms of this study, which a compared arm must not repeat.
+    :return: The compared arms in order, the seeds of their runs, and arm -> the runs folder they are in.
+    :raises SystemExit: on a malformed ``--compare``, a repeated arm, or an arm with no run of ``env_id`` there.
+    """
+    arms: list[str] = []
+    seeds: set[int] = set()
+    arm_dirs: dict[str, Path] = {}
+    for values in compare:
+        if len(values) < 2:
+            raise SystemExit(f"--compare takes STUDY_DIR ARM [ARM ...]; got {' '.join(values)!r}")
+        runs_dir = Path(values[0]) / "runs"
+        found = found_runs(env_id, runs_dir)
+        for arm in values[1:]:
+            if arm in names or arm in arm_dirs:
+                raise SystemExit(f"--compare: arm {arm!r} is given twice (in this study or another --compare)")
+            if arm not in found:
+                raise SystemExit(f"--compare: no run of arm {arm!r} on {env_id} in {runs_dir}")
+            arms.append(arm)
+            seeds.update(found[arm])
+            arm_dirs[arm] = runs_dir
+    return arms, sorted(seeds), arm_dirs
 
 
 #: Test hook (fault injection): ``RUN=task`` or ``RUN=run`` entries, comma-separated. Once the named run has written
@@ -661,7 +696,13 @@ def stop_reason(run_dir: Path, rows: list[dict[str, float]], episodes: int | Non
 
 
 def summarize(
-    env_id: str, presets: list[str], seeds: list[int], runs_dir: Path, out: Path, episodes: int | None = None
+    env_id: str,
+    presets: list[str],
+    seeds: list[int],
+    runs_dir: Path,
+    out: Path,
+    episodes: int | None = None,
+    arm_dirs: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
     """Collect the runs into a CSV, a plot and a summary (JSON and Markdown).
 
@@ -676,11 +717,17 @@ def summarize(
     :param runs_dir: Parent folder of the run directories.
     :param out: Output folder.
     :param episodes: The study's budget in episodes, against which a run stopped early; ``None``: each run's own.
+    :param arm_dirs: Arms whose runs are in another folder than ``runs_dir`` (``--compare``): arm -> that folder.
     :raises NoEvaluationsError: when none of the runs has an evaluation yet; nothing in ``out`` is written then, so an
         earlier summary there is kept.
     """
     env_name = env_short_id(env_id)
-    curves = {preset: {seed: read_results(runs_dir / run_name(env_id, preset, seed)) for seed in seeds} for preset in presets}
+    arm_dirs = arm_dirs or {}
+
+    def run_dir(preset: str, seed: int) -> Path:
+        return arm_dirs.get(preset, runs_dir) / run_name(env_id, preset, seed)
+
+    curves = {preset: {seed: read_results(run_dir(preset, seed)) for seed in seeds} for preset in presets}
     if not any(rows for per_seed in curves.values() for rows in per_seed.values()):
         raise NoEvaluationsError(
             f"no evaluations of {env_id} for arms {presets} and seeds {seeds} in {runs_dir}: nothing to"
@@ -706,9 +753,9 @@ def summarize(
                 "episodes_to_80": episodes_to_reach(rows, 0.8),
                 "episodes_to_stay_50": episodes_to_stay(rows, 0.5, STAY_EVALUATIONS),
                 "episodes_to_stay_80": episodes_to_stay(rows, 0.8, STAY_EVALUATIONS),
-                **stop_reason(runs_dir / run_name(env_id, preset, seed), rows, episodes),
-                **time_split(runs_dir / run_name(env_id, preset, seed)),
-                **cai_diagnostics(runs_dir / run_name(env_id, preset, seed)),
+                **stop_reason(run_dir(preset, seed), rows, episodes),
+                **time_split(run_dir(preset, seed)),
+                **cai_diagnostics(run_dir(preset, seed)),
             }
         for key in ("episodes_to_50", "episodes_to_80", "episodes_to_stay_50", "episodes_to_stay_80"):
             values = [s[key] for s in entry["seeds"].values()]
@@ -853,6 +900,15 @@ def main(argv: list[str] | None = None) -> int:
         metavar="NAME PRESET KEY=VALUE",
         help="a named variant of a preset, e.g. --arm cai-prio-a0.5 cai-prio cai.alpha=0.5",
     )
+    parser.add_argument(
+        "--compare",
+        nargs="+",
+        action="append",
+        default=[],
+        metavar="STUDY_DIR ARM",
+        help="also summarize these arms' runs from another study's folder (first in the tables and the plot: the"
+        " first compared arm is then the baseline of the ratios); nothing of them is run",
+    )
     parser.add_argument("--summarize-only", action="store_true", help="only collect the existing runs")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, about a minute")
     args = parser.parse_args(argv)
@@ -891,8 +947,12 @@ def main(argv: list[str] | None = None) -> int:
         summary_arms, summary_seeds = study_arms_and_seeds(env_id, names, args.seeds, runs_dir)
         if summary_arms != names or summary_seeds != sorted(args.seeds):
             print(f"the {env_id} summary covers every run found in {runs_dir}: arms {summary_arms}, seeds {summary_seeds}")
+        other_arms, other_seeds, arm_dirs = compared_arms(env_id, args.compare, summary_arms)
+        summary_seeds = sorted(set(summary_seeds).union(other_seeds))
         try:
-            summary = summarize(env_id, summary_arms, summary_seeds, runs_dir, out, args.episodes)
+            summary = summarize(
+                env_id, other_arms + summary_arms, summary_seeds, runs_dir, out, args.episodes, arm_dirs=arm_dirs
+            )
         except NoEvaluationsError as error:
             errors.append(str(error))  # the other envs are still summarized
             continue

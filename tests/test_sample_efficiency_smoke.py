@@ -306,3 +306,40 @@ def test_summary_says_from_when_success_stays_and_which_runs_stopped_early_and_w
     # without the study's budget each run's own (config.yaml) decides
     again = bench.summarize("OneDSlide-v0", ["her"], [0, 1], runs, out)
     assert [entry["stopped_early"] for entry in again["presets"]["her"]["seeds"].values()] == [False, True]
+
+
+def test_compare_summarizes_arms_of_another_study_first_without_running_them(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    header = "episode,timesteps,success_rate,mean_return,wall_time_s\n"
+    main_study, replay = tmp_path / "main", tmp_path / "replay"
+    # the other study: HER (seeds 0, 1; crosses 50 % at 8 in seed 0) and a CAI arm; this study: one EBP seed
+    for study, arm, seed, successes in (
+        (main_study, "her", 0, (0.25, 0.5)),
+        (main_study, "her", 1, (0.0, 0.25)),
+        (main_study, "cai-prio-es", 0, (0.5, 0.75)),
+        (replay, "her-ebp", 0, (0.25, 0.25)),
+    ):
+        run_dir = study / "runs" / bench.run_name("OneDSlide-v0", arm, seed)
+        run_dir.mkdir(parents=True)
+        rows = "".join(f"{4 * (i + 1)},{120 * (i + 1)},{s},-10.0,{3.0 * (i + 1)}\n" for i, s in enumerate(successes))
+        (run_dir / "results.csv").write_text(header + rows)
+    command = ["--env", "OneDSlide-v0", "--presets", "her-ebp", "--seeds", "0", "--out", str(replay), "--summarize-only"]
+    assert bench.main([*command, "--compare", str(main_study), "her", "cai-prio-es"]) == 0
+    summary = json.loads((replay / "OneDSlide-v0_summary.json").read_text())
+    # compared arms first (HER the baseline of the ratios), their seeds found in their own folder
+    assert list(summary["presets"]) == ["her", "cai-prio-es", "her-ebp"]
+    assert sorted(summary["presets"]["her"]["seeds"]) == ["0", "1"]
+    assert summary["presets"]["her"]["seeds"]["0"]["episodes_to_50"] == 8
+    assert summary["presets"]["cai-prio-es"]["seeds"]["0"]["episodes_to_50"] == 4
+    assert summary["presets"]["her-ebp"]["seeds"]["0"]["final_success"] == 0.25
+    with (replay / "OneDSlide-v0_success.csv").open() as handle:
+        assert {row["preset"] for row in csv.DictReader(handle)} == {"her", "cai-prio-es", "her-ebp"}
+    # nothing was written into the other study's folder
+    assert sorted(p.name for p in main_study.iterdir()) == ["runs"]
+    # malformed or ambiguous comparisons are one-line errors
+    with pytest.raises(SystemExit, match="--compare takes STUDY_DIR ARM"):
+        bench.main([*command, "--compare", str(main_study)])
+    with pytest.raises(SystemExit, match="arm 'her-ebp' is given twice"):
+        bench.main([*command, "--compare", str(replay), "her-ebp"])
+    with pytest.raises(SystemExit, match="no run of arm 'her-per' on OneDSlide-v0"):
+        bench.main([*command, "--compare", str(main_study), "her-per"])
