@@ -6,8 +6,9 @@ env-agnostic view of that part: the steps in which the achieved goal (the object
 threshold. In FetchPush and FetchPickAndPlace the object moves only when the robot moves it (or it is still sliding or
 falling afterwards), so "moved" is a proxy of influence there; in FetchRotTable the table moves it too, which is why
 it is a proxy and not a label. These functions compare the share of moved steps in replayed batches under the buffer's
-episode priorities with the share under uniform replay (SB3's ``HerReplayBuffer``: every stored transition equally
-likely), and correlate the scores with the movement.
+episode priorities (or, for :class:`~sb3_cai.PrioritizedHerReplayBuffer`, its transition priorities) with the share
+under uniform replay (SB3's ``HerReplayBuffer``: every stored transition equally likely), and correlate the scores
+with the movement.
 """
 
 from dataclasses import asdict, dataclass
@@ -17,6 +18,7 @@ from stable_baselines3 import HerReplayBuffer
 
 from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.episodes import EpisodeTable, episode_cells, scan_episodes
+from sb3_cai.per import PrioritizedHerReplayBuffer
 
 #: Distance the achieved goal must move in a step for the step to count as "moved" (the default of every diagnostic).
 MOVED_THRESHOLD = 1e-3
@@ -122,13 +124,27 @@ def _episode_ages(buffer: HerReplayBuffer, start_rows: np.ndarray) -> np.ndarray
     return (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1
 
 
-def _episode_sampling_mass(buffer: HerReplayBuffer, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _episode_sampling_mass(
+    buffer: HerReplayBuffer, start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per finished episode (table order), its sampling mass under uniform replay and under the buffer's priorities."""
     # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
     uniform = lengths / lengths.sum()
     if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
         return uniform, np.asarray(buffer.episode_priorities(), dtype=np.float64)
+    if isinstance(buffer, PrioritizedHerReplayBuffer):
+        return uniform, episode_sums(buffer.sampling_probabilities(), start_rows, env_indices, lengths)
     return uniform, uniform
+
+
+def _replay_moved_share(
+    buffer: HerReplayBuffer, moved: np.ndarray, episode_mass: np.ndarray, moved_counts: np.ndarray, lengths: np.ndarray
+) -> float:
+    """Expected share of moved steps in a batch: PER draws cells by their own priority; the episode-prioritized and
+    uniform buffers draw an episode by its mass and then a step uniformly within it."""
+    if isinstance(buffer, PrioritizedHerReplayBuffer):
+        return float(np.sum(buffer.sampling_probabilities()[moved]))
+    return float(np.sum(episode_mass * moved_counts / lengths))
 
 
 def replay_diagnostics(
@@ -137,8 +153,9 @@ def replay_diagnostics(
     """
     Measure how the buffer's sampling distribution relates to the steps in which the achieved goal moved.
 
-    :param buffer: A :class:`~sb3_cai.CAIHerReplayBuffer` (its scores and priorities are read, nothing is changed) or
-        a plain ``HerReplayBuffer`` (uniform replay, no scores: the baseline's figures).
+    :param buffer: A :class:`~sb3_cai.CAIHerReplayBuffer` (its scores and priorities are read, nothing is changed),
+        a :class:`~sb3_cai.PrioritizedHerReplayBuffer` (PER: its transition priorities, no scores) or a plain
+        ``HerReplayBuffer`` (uniform replay, no scores: the baseline's figures).
     :param moved_threshold: See :func:`moved_steps`.
     :param with_scores: Also correlate the scores with the movement (Spearman, ROC-AUC); ``False`` leaves both NaN
         and keeps the call cheap enough to log after every model-training round.
@@ -151,8 +168,8 @@ def replay_diagnostics(
     moved_counts = episode_sums(moved, start_rows, env_indices, lengths)
     n_transitions = int(lengths.sum())
     moved_share = float(moved_counts.sum() / n_transitions)
-    uniform, priorities = _episode_sampling_mass(buffer, lengths)
-    replay_share = float(np.sum(priorities * moved_counts / lengths))
+    uniform, priorities = _episode_sampling_mass(buffer, start_rows, env_indices, lengths)
+    replay_share = _replay_moved_share(buffer, moved, priorities, moved_counts, lengths)
     ages = _episode_ages(buffer, start_rows)
     top = np.argsort(-priorities, kind="stable")[:10]
     scored = ~np.isnan(scores)
@@ -251,7 +268,8 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
     Sampling mass on the episodes in which an achieved-goal coordinate rose (Fetch: the object was lifted), under
     uniform replay and under the buffer's priorities.
 
-    :param buffer: A :class:`~sb3_cai.CAIHerReplayBuffer` (its priorities are read, nothing is changed) or a plain
+    :param buffer: A :class:`~sb3_cai.CAIHerReplayBuffer` (its priorities are read, nothing is changed), a
+        :class:`~sb3_cai.PrioritizedHerReplayBuffer` (an episode's mass: its transitions' probabilities) or a plain
         ``HerReplayBuffer`` (uniform replay).
     :param rise_threshold: See :class:`GoalRiseDiagnostics`; finite and > 0 (Fetch default: 2 cm).
     :param axis: See :func:`episode_goal_rise`.
@@ -264,7 +282,7 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
     rise = _goal_rise(buffer, axis, start_rows, env_indices, lengths)
     if rise.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
-    uniform, priorities = _episode_sampling_mass(buffer, lengths)
+    uniform, priorities = _episode_sampling_mass(buffer, start_rows, env_indices, lengths)
     risen = rise >= rise_threshold
     n_top = rise.shape[0] // 10
     top = np.argsort(-priorities, kind="stable")[:n_top]

@@ -16,7 +16,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_cai import CAIHerReplayBuffer
+from sb3_cai import CAIHerReplayBuffer, PrioritizedHerReplayBuffer
 from sb3_cai.replay_diagnostics import (
     action_saturation,
     episode_goal_rise,
@@ -135,6 +135,36 @@ def test_uniform_replay_has_no_enrichment(cls: type, kwargs: dict) -> None:
     assert figures.enrichment == pytest.approx(1.0)
     assert figures.replay_mean_age == pytest.approx(figures.mean_age)
     assert np.isnan(figures.score_moved_roc_auc) and np.isnan(figures.score_moved_spearman)
+
+
+def test_per_transition_priorities_against_closed_form_and_sampled_batches() -> None:
+    # PER draws cells by their own priority, not an episode and then a step: the moved steps get TD errors 10× larger.
+    np.random.seed(0)
+    moved_counts = [0, 3, 0, 1, 5, 0, 2, 0]
+    buffer = filled_buffer(moved_counts, cls=PrioritizedHerReplayBuffer, alpha=0.6)
+    moved = np.array([[t < n] for n in moved_counts for t in range(LENGTH)])  # (40, 1), rows in storage order
+    td = np.where(moved[:, 0], 10.0, 1.0) * np.random.default_rng(1).uniform(0.5, 1.5, moved.shape[0])
+    buffer.update_priorities(np.arange(moved.shape[0]), td)
+    p = (td + 1e-6) ** 0.6
+    p /= p.sum()
+    episode_mass = p.reshape(len(moved_counts), LENGTH).sum(axis=1)
+    figures = replay_diagnostics(buffer, moved_threshold=STEP / 2)
+
+    assert figures.moved_step_share == pytest.approx(11 / 40)
+    assert figures.replay_moved_step_share == pytest.approx(p[moved[:, 0]].sum())
+    assert figures.replay_moved_episode_mass == pytest.approx(episode_mass[np.array(moved_counts) > 0].sum())
+    assert figures.enrichment > 2  # 10× the TD error is 10^0.6 ≈ 4× the priority: the replay favours moved steps
+    rise = goal_rise_diagnostics(buffer, rise_threshold=STEP / 2)
+    assert rise.replay_risen_mass == pytest.approx(episode_mass[np.array(moved_counts) > 0].sum())
+
+    moved_in_batches = []
+    for _ in range(200):
+        batch = buffer.sample(256)
+        change = (batch.next_observations["achieved_goal"] - batch.observations["achieved_goal"]).abs()[:, 0]
+        moved_in_batches.append((change.numpy() >= STEP / 2).mean())
+    observed = float(np.mean(moved_in_batches))
+    standard_error = np.sqrt(figures.replay_moved_step_share * (1 - figures.replay_moved_step_share) / (200 * 256))
+    assert abs(observed - figures.replay_moved_step_share) < 4 * standard_error
 
 
 def test_wrap_around_counts_only_surviving_episodes() -> None:
