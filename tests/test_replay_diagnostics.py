@@ -85,6 +85,18 @@ def filled_buffer(
     return buffer
 
 
+def assert_batches_have_moved_share(buffer: Any, expected: float, batches: int = 200, batch_size: int = 256) -> None:
+    """The share of moved steps in batches the buffer really samples is ``expected`` (within 4 standard errors;
+    HER relabels goals, not achieved goals, so a sample's movement is its stored transition's)."""
+    moved_in_batches = []
+    for _ in range(batches):
+        batch = buffer.sample(batch_size)
+        change = (batch.next_observations["achieved_goal"] - batch.observations["achieved_goal"]).abs()[:, 0]
+        moved_in_batches.append((change.numpy() >= STEP / 2).mean())
+    standard_error = np.sqrt(expected * (1 - expected) / (batches * batch_size))
+    assert abs(float(np.mean(moved_in_batches)) - expected) < 4 * standard_error
+
+
 def test_episode_sums_match_a_loop_with_wrap_around() -> None:
     rng = np.random.default_rng(0)
     values = rng.random((17, 3))
@@ -115,15 +127,8 @@ def test_rank_priorities_against_closed_form_and_sampled_batches() -> None:
     assert figures.mean_age == pytest.approx(ages.mean())
     assert figures.replay_mean_age == pytest.approx(np.sum(p * ages))
 
-    # The prediction holds for the batches the buffer really samples (HER relabels goals, not achieved goals).
-    moved_in_batches = []
-    for _ in range(200):
-        batch = buffer.sample(256)
-        change = (batch.next_observations["achieved_goal"] - batch.observations["achieved_goal"]).abs()[:, 0]
-        moved_in_batches.append((change.numpy() >= STEP / 2).mean())
-    observed = float(np.mean(moved_in_batches))
-    standard_error = np.sqrt(figures.replay_moved_step_share * (1 - figures.replay_moved_step_share) / (200 * 256))
-    assert abs(observed - figures.replay_moved_step_share) < 4 * standard_error
+    # The prediction holds for the batches the buffer really samples.
+    assert_batches_have_moved_share(buffer, figures.replay_moved_step_share)
 
 
 @pytest.mark.parametrize("cls, kwargs", [(CAIHerReplayBuffer, {"prioritization": "uniform"}), (HerReplayBuffer, {})])
@@ -157,14 +162,7 @@ def test_per_transition_priorities_against_closed_form_and_sampled_batches() -> 
     rise = goal_rise_diagnostics(buffer, rise_threshold=STEP / 2)
     assert rise.replay_risen_mass == pytest.approx(episode_mass[np.array(moved_counts) > 0].sum())
 
-    moved_in_batches = []
-    for _ in range(200):
-        batch = buffer.sample(256)
-        change = (batch.next_observations["achieved_goal"] - batch.observations["achieved_goal"]).abs()[:, 0]
-        moved_in_batches.append((change.numpy() >= STEP / 2).mean())
-    observed = float(np.mean(moved_in_batches))
-    standard_error = np.sqrt(figures.replay_moved_step_share * (1 - figures.replay_moved_step_share) / (200 * 256))
-    assert abs(observed - figures.replay_moved_step_share) < 4 * standard_error
+    assert_batches_have_moved_share(buffer, figures.replay_moved_step_share)
 
 
 def test_wrap_around_counts_only_surviving_episodes() -> None:
