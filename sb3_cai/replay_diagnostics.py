@@ -124,27 +124,22 @@ def _episode_ages(buffer: HerReplayBuffer, start_rows: np.ndarray) -> np.ndarray
     return (buffer.pos - 1 - start_rows) % buffer.buffer_size + 1
 
 
-def _episode_sampling_mass(
+def _sampling_mass(
     buffer: HerReplayBuffer, start_rows: np.ndarray, env_indices: np.ndarray, lengths: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per finished episode (table order), its sampling mass under uniform replay and under the buffer's priorities."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """
+    Per finished episode (table order), its sampling mass under uniform replay and under the buffer's priorities;
+    and, for PER (which draws cells by their own priority, not an episode and then a step uniformly within it), the
+    probability of every cell (``None`` for the other buffers).
+    """
     # Upstream HER sampling: every stored transition is equally likely, i.e. episodes in proportion to their length.
     uniform = lengths / lengths.sum()
     if isinstance(buffer, CAIHerReplayBuffer) and buffer.prioritization != "uniform":
-        return uniform, np.asarray(buffer.episode_priorities(), dtype=np.float64)
+        return uniform, np.asarray(buffer.episode_priorities(), dtype=np.float64), None
     if isinstance(buffer, PrioritizedHerReplayBuffer):
-        return uniform, episode_sums(buffer.sampling_probabilities(), start_rows, env_indices, lengths)
-    return uniform, uniform
-
-
-def _replay_moved_share(
-    buffer: HerReplayBuffer, moved: np.ndarray, episode_mass: np.ndarray, moved_counts: np.ndarray, lengths: np.ndarray
-) -> float:
-    """Expected share of moved steps in a batch: PER draws cells by their own priority; the episode-prioritized and
-    uniform buffers draw an episode by its mass and then a step uniformly within it."""
-    if isinstance(buffer, PrioritizedHerReplayBuffer):
-        return float(np.sum(buffer.sampling_probabilities()[moved]))
-    return float(np.sum(episode_mass * moved_counts / lengths))
+        cells = buffer.sampling_probabilities()
+        return uniform, episode_sums(cells, start_rows, env_indices, lengths), cells
+    return uniform, uniform, None
 
 
 def replay_diagnostics(
@@ -168,8 +163,11 @@ def replay_diagnostics(
     moved_counts = episode_sums(moved, start_rows, env_indices, lengths)
     n_transitions = int(lengths.sum())
     moved_share = float(moved_counts.sum() / n_transitions)
-    uniform, priorities = _episode_sampling_mass(buffer, start_rows, env_indices, lengths)
-    replay_share = _replay_moved_share(buffer, moved, priorities, moved_counts, lengths)
+    uniform, priorities, cell_mass = _sampling_mass(buffer, start_rows, env_indices, lengths)
+    if cell_mass is None:  # an episode by its mass, then a step uniformly within it
+        replay_share = float(np.sum(priorities * moved_counts / lengths))
+    else:
+        replay_share = float(np.sum(cell_mass[moved]))
     ages = _episode_ages(buffer, start_rows)
     top = np.argsort(-priorities, kind="stable")[:10]
     scored = ~np.isnan(scores)
@@ -282,7 +280,7 @@ def goal_rise_diagnostics(buffer: HerReplayBuffer, rise_threshold: float = 0.02,
     rise = _goal_rise(buffer, axis, start_rows, env_indices, lengths)
     if rise.shape[0] == 0:
         raise ValueError("The buffer holds no finished episode to diagnose")
-    uniform, priorities = _episode_sampling_mass(buffer, start_rows, env_indices, lengths)
+    uniform, priorities, _ = _sampling_mass(buffer, start_rows, env_indices, lengths)
     risen = rise >= rise_threshold
     n_top = rise.shape[0] // 10
     top = np.argsort(-priorities, kind="stable")[:n_top]
