@@ -26,40 +26,28 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
+from bench_buffer_sampling import median_time
 from gymnasium import spaces
 
 from sb3_cai.influence import CAIModel, CAIModelTrainer, CAIScorer
 
 
-def _synchronize(device: th.device) -> None:
-    if device.type == "cuda":
-        th.cuda.synchronize(device)
+def synchronized(fn: Callable[[], object], device: th.device) -> Callable[[], None]:
+    """``fn`` followed by a device synchronization: CUDA kernels run asynchronously, and without the sync the clock
+    would stop before they finish (each timed call then also starts on an idle device)."""
 
-
-def median_seconds(fn: Callable[[], object], repeats: int, device: th.device) -> float:
-    """Median wall seconds of ``fn()`` over ``repeats`` calls after one warm-up call, the device synchronized around
-    each (CUDA kernels run asynchronously: without the sync the clock would stop before they finish).
-
-    :param fn: The timed work.
-    :param repeats: Timed calls.
-    :param device: Device to synchronize.
-    """
-    fn()
-    times = []
-    for _ in range(repeats):
-        _synchronize(device)
-        start = time.perf_counter()
+    def call() -> None:
         fn()
-        _synchronize(device)
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+        if device.type == "cuda":
+            th.cuda.synchronize(device)
+
+    return call
 
 
 def measure(device_name: str, args: argparse.Namespace) -> dict[str, float]:
@@ -77,11 +65,12 @@ def measure(device_name: str, args: argparse.Namespace) -> dict[str, float]:
     th.manual_seed(0)
     model = CAIModel(args.obs_dim, args.action_dim, args.target_dim, hidden_sizes=tuple(args.hidden), target_scale=50.0)
     trainer = CAIModelTrainer(model, batch_size=args.batch_size, device=device, seed=0)
-    train = median_seconds(lambda: trainer.fit(obs, actions, delta_goal, args.batches), args.repeats, device)
+    fit = synchronized(lambda: trainer.fit(obs, actions, delta_goal, args.batches), device)
+    train = median_time(fit, args.repeats, warmup=1)
     model.eval()
     scorer = CAIScorer(model, spaces.Box(-1.0, 1.0, (args.action_dim,), np.float32), n_actions=args.n_actions, seed=0)
     states = obs[: args.states]
-    score = median_seconds(lambda: scorer(states), args.repeats, device)
+    score = median_time(synchronized(lambda: scorer(states), device), args.repeats, warmup=1)
     ms_per_minibatch = 1e3 * train / args.batches
     us_per_transition = 1e6 * score / states.shape[0]
     round_s = args.minibatches_per_episode * ms_per_minibatch / 1e3
