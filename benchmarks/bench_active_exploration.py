@@ -6,14 +6,20 @@ process (medians of ``--repeats`` calls of the CPU time they take, torch on one 
 
 - ``env_step``: one ``step()`` of the env (FetchPickAndPlace-v4 by default: 20 MuJoCo substeps);
 - ``active_decision``: :meth:`~sb3_cai.callbacks.ActiveExplorationCallback.select_active` for ``n_envs`` states
-  (candidates drawn, scored, argmax), with the paper's model (4 × 256 tanh, input BatchNorm);
+  (candidates drawn, scored, argmax), with the paper's model (4 × 256 tanh, input BatchNorm), eager and with
+  ``cai.active_compile`` (``torch.compile``; each number of states is compiled before the timing, its compile time
+  printed);
 - their ratio, and the expected share of a step, ``ε · active_decision / env_step``.
+
+The measurements alternate in ``--rounds`` rounds and each figure is the median of its rounds' medians, so that a
+change of the machine's speed during the run hits all of them alike.
 
 Usage::
 
     python benchmarks/bench_active_exploration.py                    # FetchPickAndPlace-v4, n_envs 1 and 4
     python benchmarks/bench_active_exploration.py --json results/performance/active_exploration.json
     python benchmarks/bench_active_exploration.py --smoke            # a few calls (used by the tests)
+    python benchmarks/bench_active_exploration.py --no-compiled      # eager only (no C++ compiler needed)
 """
 
 import argparse
@@ -21,6 +27,7 @@ import json
 import platform
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -48,8 +55,9 @@ def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 20) -> flo
     return float(np.median(times))
 
 
-def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float) -> dict[str, Any]:
-    """The figures for one env (see the module docstring)."""
+def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float, rounds: int, compiled: bool) -> dict[str, Any]:
+    """The figures for one env (see the module docstring): ``rounds`` alternating rounds of every measurement, each
+    figure the median of its rounds' medians."""
     env = gym.make(ensure_env_registered(env_id))
     obs, _ = env.reset(seed=0)
 
@@ -59,7 +67,6 @@ def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float) -> di
         if terminated or truncated:
             obs, _ = env.reset()
 
-    env_step = median_seconds(step, repeats)
     obs_space, action_space = env.observation_space, env.action_space
     assert isinstance(obs_space, spaces.Dict) and isinstance(action_space, spaces.Box)
     obs_dim = int(np.prod(obs_space["observation"].shape))  # type: ignore[arg-type]
@@ -67,19 +74,40 @@ def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float) -> di
     target_dim = int(np.prod(obs_space["achieved_goal"].shape))  # type: ignore[arg-type]
     th.manual_seed(0)
     model = CAIModel(obs_dim, action_dim, target_dim, target_scale=50.0).eval()  # at rest as in a run
-    scorer = CAIScorer(model, spaces.Box(-1.0, 1.0, (action_dim,), np.float32), seed=0)
+    unit_box = spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+    scorers = {"eager": CAIScorer(model, unit_box, seed=0)}
+    if compiled:
+        scorers["compiled"] = CAIScorer(model, unit_box, seed=0, compile_actions=True)
     callback = ActiveExplorationCallback(eps=eps, seed=0)
     rng = np.random.default_rng(0)
-    decisions: dict[str, dict[str, float]] = {}
-    for n_envs in n_envs_list:
-        states = rng.normal(size=(n_envs, obs_dim)).astype(np.float32)
-        seconds = median_seconds(lambda states=states: callback.select_active(scorer, states), repeats)
-        decisions[str(n_envs)] = {
-            "active_decision_s": seconds,
-            "ratio_to_env_step": seconds / (env_step * n_envs),
-            "expected_share_of_step": eps * seconds / (env_step * n_envs + eps * seconds),
-        }
-    return {"env": env_id, "eps": eps, "env_step_s": env_step, "n_envs": decisions}
+    states = {n_envs: rng.normal(size=(n_envs, obs_dim)).astype(np.float32) for n_envs in n_envs_list}
+    compile_s: dict[str, float] = {}
+    if compiled:
+        for n_envs in n_envs_list:  # each number of states compiles once, before anything is timed
+            start = time.perf_counter()
+            callback.select_active(scorers["compiled"], states[n_envs])
+            compile_s[str(n_envs)] = time.perf_counter() - start
+    env_steps: list[float] = []
+    times: dict[tuple[str, int], list[float]] = {(mode, n): [] for mode in scorers for n in n_envs_list}
+    for _ in range(rounds):  # alternating, so that a change of the machine's speed hits every figure alike
+        env_steps.append(median_seconds(step, repeats))
+        for n_envs in n_envs_list:
+            for mode, scorer in scorers.items():
+                decide = partial(callback.select_active, scorer, states[n_envs])
+                times[mode, n_envs].append(median_seconds(decide, repeats))
+    env_step = float(np.median(env_steps))
+    decisions: dict[str, dict[str, Any]] = {}
+    for mode in scorers:
+        for n_envs in n_envs_list:
+            seconds = float(np.median(times[mode, n_envs]))
+            decisions[str(n_envs) if mode == "eager" else f"{n_envs}, {mode}"] = {
+                "active_decision_s": seconds,
+                "rounds_s": times[mode, n_envs],
+                "ratio_to_env_step": seconds / (env_step * n_envs),
+                "expected_share_of_step": eps * seconds / (env_step * n_envs + eps * seconds),
+                **({"compile_s": compile_s[str(n_envs)]} if mode == "compiled" else {}),
+            }
+    return {"env": env_id, "eps": eps, "env_step_s": env_step, "env_step_rounds_s": env_steps, "n_envs": decisions}
 
 
 def main() -> None:
@@ -88,20 +116,28 @@ def main() -> None:
     parser.add_argument("--n-envs", nargs="+", type=int, default=[1, 4])
     parser.add_argument("--repeats", type=int, default=2_000)
     parser.add_argument("--eps", type=float, default=0.3, help="share of steps with an active action")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of every measurement")
+    parser.add_argument(
+        "--no-compiled", dest="compiled", action="store_false", help="leave out cai.active_compile (torch.compile)"
+    )
     parser.add_argument("--json", default=None, help="write the figures here")
     parser.add_argument("--smoke", action="store_true", help="a few calls on 1D-Slide")
     args = parser.parse_args()
     th.set_num_threads(1)
     if args.smoke:
-        args.env, args.repeats = "OneDSlide-v0", 20
-    result = measure(args.env, args.n_envs, args.repeats, args.eps)
+        args.env, args.repeats, args.rounds = "OneDSlide-v0", 20, 1
+    result = measure(args.env, args.n_envs, args.repeats, args.eps, args.rounds, args.compiled)
     result["machine"] = {"processor": platform.processor() or platform.machine(), "torch": th.__version__}
-    print(f"{result['env']}: env step {result['env_step_s'] * 1e6:.0f} µs (median of {args.repeats})")
+    print(
+        f"{result['env']}: env step {result['env_step_s'] * 1e6:.0f} µs "
+        f"(median of {args.rounds} rounds of {args.repeats} calls)"
+    )
     for n_envs, figures in result["n_envs"].items():
+        compiled = f" (compiled in {figures['compile_s']:.1f} s)" if "compile_s" in figures else ""
         print(
             f"  n_envs {n_envs}: active decision {figures['active_decision_s'] * 1e6:.0f} µs = "
             f"{figures['ratio_to_env_step']:.2f} × the env steps; at ε = {args.eps} "
-            f"{100 * figures['expected_share_of_step']:.1f} % of a step"
+            f"{100 * figures['expected_share_of_step']:.1f} % of a step{compiled}"
         )
     if args.json:
         with open(args.json, "w") as file:

@@ -231,7 +231,7 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
             "max_var": cai["max_var"],
             "target_scale": cai["target_scale"],
         },
-        "scorer_kwargs": {"n_actions": cai["n_actions"]},
+        "scorer_kwargs": {"n_actions": cai["n_actions"], "compile_actions": cai["active_compile"]},
         "trainer_kwargs": {"lr": cai["model_lr"], "precision": cai["model_precision"], "fused": cai["model_fused_adam"]},
         "round_settings": {key: cai[key] for key in ROUND_KEYS},
         "rescore_newest_only": cai["rescore_newest_only"],

@@ -169,6 +169,9 @@ class CAISettings:
     :param active: active action selection [ActiveExplorationCallback]
     :param active_eps: probability of an active action per step [ActiveExplorationCallback ``eps``]
     :param n_candidates: candidate actions per active decision [ActiveExplorationCallback]
+    :param active_compile: fuse each active decision's model query and KL estimate with ``torch.compile`` (the same
+        values up to rounding; compiles for seconds at the first decision; needs a C++ compiler on the CPU)
+        [CAIScorer ``compile_actions``]
     :param n_actions: K, action samples in the CAI estimate [CAIScorer]
     :param target_scale: factor on Δ achieved goal, the model's target [CAIModel]
     :param hidden_sizes: hidden layers of the forward model [CAIModel]
@@ -213,6 +216,7 @@ class CAISettings:
     active: bool = False
     active_eps: float = setting(0.3, _probability)
     n_candidates: int = setting(32, _at_least(2))
+    active_compile: bool = False
     n_actions: int = setting(32, _at_least(2))
     target_scale: float = setting(1.0, _positive)
     hidden_sizes: tuple[int, ...] = (256, 256, 256, 256)

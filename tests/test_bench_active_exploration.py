@@ -11,6 +11,8 @@ def test_bench_active_exploration_smoke() -> None:
     assert step is not None and int(step.group(1)) >= 0
     decisions = re.findall(r"n_envs (\d+): active decision (\d+) µs = ([\d.]+) × the env steps; at ε = 0.3 ([\d.]+) %", out)
     assert [n for n, *_ in decisions] == ["1", "4"]
+    compiled = re.findall(r"n_envs (\d+), compiled: active decision (\d+) µs = ([\d.]+) × .*\(compiled in ([\d.]+) s", out)
+    assert [n for n, *_ in compiled] == ["1", "4"]
     for _, _, ratio, share in decisions:
         # share = ε·d / (env + ε·d) with d / env = ratio: the printed figures agree with each other.
         expected = 100 * 0.3 * float(ratio) / (1 + 0.3 * float(ratio))

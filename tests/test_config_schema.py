@@ -25,6 +25,7 @@ SIGNATURE_DEFAULTS: list[tuple[str, str, str, Any]] = [
     ("sb3_cai.callbacks:CAIModelTrainingCallback", "rescore_newest_only", "rescore_newest_only", CAISettings),
     ("sb3_cai.callbacks:CAIModelTrainingCallback", "device", "device", CAISettings),
     ("sb3_cai.influence.scorer:CAIScorer", "n_actions", "n_actions", CAISettings),
+    ("sb3_cai.influence.scorer:CAIScorer", "compile_actions", "active_compile", CAISettings),
     ("sb3_cai.influence.model:CAIModel", "hidden_sizes", "hidden_sizes", CAISettings),
     ("sb3_cai.influence.model:CAIModel", "activation", "activation", CAISettings),
     ("sb3_cai.influence.model:CAIModel", "input_norm", "input_norm", CAISettings),

@@ -10,6 +10,8 @@ pairs, and the whole replay buffer is rescored after every model round. These ar
   product, derived weights computed once per scoring call and reusable activation buffers.
 - :func:`kl_to_mixture_no_grad`: the ½(U + L) bounds from sums of exponentials whose largest term is known in closed
   form, so that they need no max-shift and no logarithm per pair and dimension.
+- :class:`CompiledActionScores`: an active decision's forward pass and KL estimate in one ``torch.compile`` graph
+  (``cai.active_compile``).
 - :func:`fill_chunks`: chunks scored side by side on worker threads with one torch thread each, because torch's
   intra-op threading of the small per-chunk operations scales poorly (docs/performance.md).
 
@@ -53,7 +55,7 @@ class BatchedForward:
     ``model(obs.repeat_interleave(K, 0), actions.reshape(N * K, -1))`` up to rounding, and faster.
 
     - ``W [s; a] + b = (W_s s + b) + W_a a``: the observation's share of the first layer is computed once for its
-      ``K`` actions (the input BatchNorm, per feature, is applied to both parts separately).
+      ``K`` actions; the eval-mode input BatchNorm, an affine map per feature, is folded into ``W`` and ``b``.
     - A Tanh network runs in its sigmoid form: ``tanh(z) = 2 σ(2z) − 1``, so with ``g = σ(2z)`` in place of each hidden
       output ``h = 2g − 1`` the first layer takes ``2W, 2b``, every further hidden layer ``4W, 2(b − W 1)`` and the
       heads ``2W, b − W 1``. The same function with an activation that torch vectorises better (its ``sigmoid`` is
@@ -107,20 +109,46 @@ class BatchedForward:
             only). The outputs never alias them.
         :return: ``(mean, var)``, each of shape (N, K, target_dim).
         """
-        model = self.model
+        self.check_inputs(obs, actions)
+        buffers = None if workspace is None else self._check_workspace(workspace, actions.shape[0] * actions.shape[1], obs)
+        return self.query(obs, actions, self._cached_layers(), buffers)
+
+    def check_inputs(self, obs: th.Tensor, actions: th.Tensor) -> None:
+        """
+        The checks of :meth:`__call__`: shapes, and the model in eval mode.
+
+        :param obs: Observations of shape (N, obs_dim).
+        :param actions: Actions of shape (N, K, action_dim).
+        """
         if obs.ndim != 2 or actions.ndim != 3 or obs.shape[0] != actions.shape[0]:
             raise ValueError(
                 f"obs must be (N, obs_dim) and actions (N, K, action_dim), got {tuple(obs.shape)} and {tuple(actions.shape)}"
             )
-        if model.training:
+        if self.model.training:
             raise RuntimeError("BatchedForward needs the model in eval mode (BatchNorm's running statistics)")
-        model._check_inputs(obs, actions[:, 0])
+        self.model._check_inputs(obs, actions[:, 0])
+
+    def query(
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        layers: Sequence[Sequence[th.Tensor]],
+        buffers: tuple[th.Tensor, th.Tensor] | None = None,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The arithmetic of :meth:`__call__` on derived weights, without its checks: tensor code only, which
+        ``torch.compile`` traces in one graph (:class:`CompiledActionScores`).
+
+        :param obs: Observations of shape (N, obs_dim).
+        :param actions: Actions of shape (N, K, action_dim).
+        :param layers: The derived weights (:meth:`derived_layers`).
+        :param buffers: Checked workspace buffers, or ``None`` for fresh outputs.
+        :return: ``(mean, var)``, each of shape (N, K, target_dim).
+        """
+        model = self.model
         n_states, n_actions = actions.shape[:2]
         rows = n_states * n_actions
-        buffers = None if workspace is None else self._check_workspace(workspace, rows, obs)
-        if model.input_norm is not None:
-            obs, actions = self._normalize_split(obs, actions)
-        (obs_weight, action_weight, first_bias), *hidden, (head_weight, head_bias) = self._cached_layers()
+        (obs_weight, action_weight, first_bias), *hidden, (head_weight, head_bias) = layers
         obs_part = F.linear(obs, obs_weight, first_bias)  # (N, H)
         flat_actions = actions.reshape(rows, model.action_dim)
         if buffers is None:
@@ -231,6 +259,11 @@ class BatchedForward:
         ``load_state_dict``) raises one, so equal versions mean equal weights."""
         return tuple((tensor.data_ptr(), tensor._version) for tensor in self._tensors)
 
+    def derived_layers(self) -> list[tuple[th.Tensor, ...]]:
+        """The weights :meth:`query` takes, derived from the model's parameters and buffers now (cached inside
+        :meth:`weights_cached` without autograd, see the class docstring)."""
+        return self._cached_layers()
+
     def _cached_layers(self) -> list[tuple[th.Tensor, ...]]:
         """:meth:`_layers_now`, computed once per :meth:`weights_cached` context when autograd is off, and kept for
         later contexts until the parameters change (an active action scores one state per call: recomputing the
@@ -247,13 +280,20 @@ class BatchedForward:
         return layers
 
     def _layers_now(self) -> list[tuple[th.Tensor, ...]]:
-        """``(W_s, W_a^T, b)`` of the first layer, ``(W, b)`` of every further hidden layer and of the stacked heads,
-        in the sigmoid form for a Tanh network (see the class docstring)."""
+        """``(W_s, W_a^T, b)`` of the first layer (the input BatchNorm folded in), ``(W, b)`` of every further hidden
+        layer and of the stacked heads, in the sigmoid form for a Tanh network (see the class docstring)."""
         model = self.model
         first, *rest = self._hidden_linears()
         sigmoid_form = self.tanh_as_sigmoid
         weight: th.Tensor = first.weight
         bias: th.Tensor = first.bias
+        norm = model.input_norm
+        if norm is not None:
+            # The eval-mode input BatchNorm is the affine map x·scale + shift, per input feature: folded into the first
+            # layer, W (x·scale + shift) + b = (W·scale) x + (W shift + b), it costs nothing per call.
+            assert norm.running_mean is not None and norm.running_var is not None
+            scale = th.rsqrt(norm.running_var + norm.eps)
+            weight, bias = weight * scale, bias - weight @ (norm.running_mean * scale)
         if sigmoid_form:
             weight, bias = 2.0 * weight, 2.0 * bias
         # The action part is transposed once here: a strided (A, H) operand is slower.
@@ -269,17 +309,6 @@ class BatchedForward:
             head_weight, head_bias = 2.0 * head_weight, head_bias - head_weight.sum(dim=1)
         layers.append((head_weight, head_bias))
         return layers
-
-    def _normalize_split(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Eval-mode input BatchNorm applied to the observation and the action parts separately (it is per-feature)."""
-        norm = self.model.input_norm
-        assert norm is not None and norm.running_mean is not None and norm.running_var is not None
-        obs_dim = self.model.obs_dim
-        scale = th.rsqrt(norm.running_var + norm.eps)
-        shift = -norm.running_mean * scale
-        obs = obs * scale[:obs_dim] + shift[:obs_dim]
-        actions = actions * scale[obs_dim:] + shift[obs_dim:]
-        return obs, actions
 
 
 # Up to this many dimensions the bounds are sums of exponentials without a shift (see mixture_bounds_no_grad).
@@ -367,6 +396,65 @@ def kl_to_mixture_no_grad(mean: th.Tensor, var: th.Tensor, approx: KLApproximati
     if approx == "lower":
         return lower
     return upper.add_(lower).mul_(0.5)
+
+
+class CompiledActionScores:
+    """
+    Per-candidate contributions ``KL_k`` of a few states' ``K`` candidate actions (an active decision), forward pass and
+    KL estimate compiled together by ``torch.compile`` into a few fused kernels: equal to
+    ``kl_to_mixture_no_grad(*batched(obs, actions), approx)`` up to rounding, at a fraction of its cost per call.
+
+    An active decision is a tiny batch (``K = 32`` rows for one env): eager PyTorch spends most of it on the overhead
+    of ~140 small operations, not on the arithmetic. The compiled graph runs the matrix products and one loop per
+    fused elementwise chain. Each input shape is compiled once (the first call of a shape takes seconds); the weights
+    are inputs of the graph, so a model round's new weights reuse it. Inductor on the CPU needs a C++ compiler.
+
+    Called under ``torch.inference_mode`` with the model in eval mode, inside :meth:`BatchedForward.weights_cached`
+    (as :class:`~sb3_cai.influence.scorer.CAIScorer` does). Pickles and deep copies drop the compiled graph.
+
+    :param batched: The batched query of the model.
+    :param approx: The KL estimate (see :func:`~sb3_cai.influence.kl.kl_to_mixture`).
+    """
+
+    def __init__(self, batched: BatchedForward, approx: KLApproximation = "var_prod") -> None:
+        self.batched = batched
+        self.approx: KLApproximation = approx
+        self._compiled: Callable[..., tuple[th.Tensor, th.Tensor]] | None = None
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"batched": self.batched, "approx": self.approx, "_compiled": None}
+
+    def _scores(
+        self, obs: th.Tensor, actions: th.Tensor, layers: Sequence[Sequence[th.Tensor]]
+    ) -> tuple[th.Tensor, th.Tensor]:
+        mean, var = self.batched.query(obs, actions, layers)
+        scores = kl_to_mixture_no_grad(mean, var, self.approx)
+        # The scorer's output checks, reduced in the same graph (one host sync for all of them).
+        valid = th.isfinite(mean).all() & th.isfinite(var).all() & (var > 0).all() & th.isfinite(scores).all()
+        return scores, valid
+
+    def __call__(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, bool]:
+        """
+        :param obs: Observations of shape (N, obs_dim), checked.
+        :param actions: Candidate actions of shape (N, K, action_dim), checked.
+        :return: ``(scores, valid)``: contributions of shape (N, K) and whether mean, variance and scores were all
+            finite and every variance positive.
+        """
+        layers = self.batched.derived_layers()
+        if self._compiled is None:
+            compiled = th.compile(self._scores, dynamic=False, fullgraph=True)
+            try:
+                scores, valid = compiled(obs, actions, layers)
+            except Exception as error:  # inductor's errors have many types; the first line says what failed
+                first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+                raise RuntimeError(
+                    f"torch.compile of the active decision failed ({type(error).__name__}: {first_line}); "
+                    "set cai.active_compile=false, or install a C++ compiler for inductor on the CPU"
+                ) from error
+            self._compiled = compiled
+        else:
+            scores, valid = self._compiled(obs, actions, layers)
+        return scores, bool(valid)
 
 
 # Chunks in flight per worker thread in fill_chunks (bounds the memory of the inputs made ahead).

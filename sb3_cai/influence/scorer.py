@@ -10,7 +10,7 @@ from torch import nn
 from torch.nn.utils import parametrize
 
 from sb3_cai.config import CAISettings, check_setting
-from sb3_cai.influence.fast import BatchedForward, fill_chunks, kl_to_mixture_no_grad
+from sb3_cai.influence.fast import BatchedForward, CompiledActionScores, fill_chunks, kl_to_mixture_no_grad
 from sb3_cai.influence.kl import KL_APPROXIMATIONS, KLApproximation, gaussian_entropy
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.utils import module_mode
@@ -85,6 +85,10 @@ class CAIScorer:
         and one (the calling thread, with torch's own threading) otherwise; ``1`` always scores in the calling thread.
         The sampled actions, and so the scores up to floating-point rounding, do not depend on it; the process's torch
         thread setting is the same after a call as before.
+    :param compile_actions: Run :meth:`action_scores` (an active decision) for a :class:`~sb3_cai.influence.model.CAIModel`
+        through :class:`~sb3_cai.influence.fast.CompiledActionScores`: the forward pass and the KL estimate fused by
+        ``torch.compile`` (the same values up to rounding; each new number of states compiles once, for seconds;
+        inductor on the CPU needs a C++ compiler). Batches larger than one chunk, and other models, run eagerly.
     """
 
     def __init__(
@@ -97,6 +101,7 @@ class CAIScorer:
         chunk_size: int | None = None,
         device: th.device | str | None = None,
         n_threads: int | None = None,
+        compile_actions: bool = CAISettings.active_compile,
     ) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
@@ -130,6 +135,9 @@ class CAIScorer:
         self._range = self.action_space.high.astype(np.float64) - self._low
         # The fast query of a CAIModel; it also keeps the activation buffers that the chunks reuse on the CPU.
         self._batched = BatchedForward(model) if isinstance(model, CAIModel) else None
+        if not isinstance(compile_actions, (bool, np.bool_)):
+            raise TypeError(f"compile_actions must be a bool, got {compile_actions!r}")
+        self._compiled = CompiledActionScores(self._batched, approx) if compile_actions and self._batched is not None else None
         self._submodules = list(model.modules())  # the model's structure is fixed: walked once
 
     @property
@@ -210,9 +218,26 @@ class CAIScorer:
             raise ValueError(f"candidates need K >= 2 actions per state to form a mixture, got shape {candidates.shape}")
         if not np.issubdtype(candidates.dtype, np.number) or not np.all(np.isfinite(candidates)):
             raise ValueError("candidates contain non-finite or non-numeric values")
+        if self._compiled is not None and obs.shape[0] <= self.chunk_size:
+            scores = self._compiled_action_scores(obs, candidates)
+            if scores is not None:
+                return scores
         return self._map_chunks(
             obs, lambda o, a: kl_to_mixture_no_grad(*self._predict(o, a), self.approx), candidates=candidates
         )
+
+    def _compiled_action_scores(self, obs: np.ndarray, candidates: np.ndarray) -> np.ndarray | None:
+        """:meth:`action_scores` of one chunk through the compiled graph; ``None`` where an output check failed (the
+        eager path then raises the error that names it)."""
+        assert self._compiled is not None and self._batched is not None
+        obs_t = th.as_tensor(obs, device=self.device).to(self.dtype)
+        actions_t = th.as_tensor(candidates, device=self.device).to(self.dtype)
+        with module_mode(self.model, False, self._submodules), self._batched.weights_cached(), th.inference_mode():
+            self._batched.check_inputs(obs_t, actions_t)
+            scores, valid = self._compiled(obs_t, actions_t)
+            if not valid:
+                return None
+            return scores.cpu().numpy().astype(np.float64)
 
     def entropy(self, obs: np.ndarray) -> np.ndarray:
         """
