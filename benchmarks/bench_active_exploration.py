@@ -9,6 +9,8 @@ process (medians of ``--repeats`` calls of the CPU time they take, torch on one 
   (candidates drawn, scored, argmax), with the paper's model (4 × 256 tanh, input BatchNorm), eager and with
   ``cai.active_compile`` (``torch.compile``; each number of states is compiled before the timing, its compile time
   printed);
+- ``hidden_layers_floor``: the states' ``K`` rows through the model's hidden layers after the first (each a matrix
+  product and the activation), the arithmetic that no implementation of the decision avoids;
 - their ratio, and the expected share of a step, ``ε · active_decision / env_step``.
 
 The measurements alternate in ``--rounds`` rounds and each figure is the median of its rounds' medians, so that a
@@ -17,7 +19,7 @@ change of the machine's speed during the run hits all of them alike.
 Usage::
 
     python benchmarks/bench_active_exploration.py                    # FetchPickAndPlace-v4, n_envs 1 and 4
-    python benchmarks/bench_active_exploration.py --json results/performance/active_exploration.json
+    python benchmarks/bench_active_exploration.py --json results/performance/active_exploration_compiled_run1.json
     python benchmarks/bench_active_exploration.py --smoke            # a few calls (used by the tests)
     python benchmarks/bench_active_exploration.py --no-compiled      # eager only (no C++ compiler needed)
 """
@@ -55,6 +57,20 @@ def median_seconds(fn: Callable[[], Any], repeats: int, warmup: int = 20) -> flo
     return float(np.median(times))
 
 
+def hidden_layers_floor(model: CAIModel, rows: int) -> Callable[[], None]:
+    """The arithmetic no implementation of a decision avoids: ``rows`` (states × K) through the model's hidden layers
+    after the first (matrix product with bias, then the activation in place), without autograd."""
+    layers = [(layer.weight.detach(), layer.bias.detach()) for layer in model.hidden[1:]]  # type: ignore[union-attr]
+    x = th.rand(rows, layers[0][0].shape[1]) if layers else th.rand(rows, 1)
+
+    def run() -> None:
+        with th.inference_mode():
+            for weight, bias in layers:
+                th.addmm(bias, x, weight.t()).sigmoid_()
+
+    return run
+
+
 def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float, rounds: int, compiled: bool) -> dict[str, Any]:
     """The figures for one env (see the module docstring): ``rounds`` alternating rounds of every measurement, each
     figure the median of its rounds' medians."""
@@ -88,13 +104,16 @@ def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float, round
             callback.select_active(scorers["compiled"], states[n_envs])
             compile_s[str(n_envs)] = time.perf_counter() - start
     env_steps: list[float] = []
-    times: dict[tuple[str, int], list[float]] = {(mode, n): [] for mode in scorers for n in n_envs_list}
+    times: dict[tuple[str, int], list[float]] = {(mode, n): [] for mode in [*scorers, "floor"] for n in n_envs_list}
     for _ in range(rounds):  # alternating, so that a change of the machine's speed hits every figure alike
         env_steps.append(median_seconds(step, repeats))
         for n_envs in n_envs_list:
             for mode, scorer in scorers.items():
                 decide = partial(callback.select_active, scorer, states[n_envs])
                 times[mode, n_envs].append(median_seconds(decide, repeats))
+            times["floor", n_envs].append(
+                median_seconds(hidden_layers_floor(model, n_envs * scorers["eager"].n_actions), repeats)
+            )
     env_step = float(np.median(env_steps))
     decisions: dict[str, dict[str, Any]] = {}
     for mode in scorers:
@@ -106,6 +125,7 @@ def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float, round
                 "ratio_to_env_step": seconds / (env_step * n_envs),
                 "expected_share_of_step": eps * seconds / (env_step * n_envs + eps * seconds),
                 **({"compile_s": compile_s[str(n_envs)]} if mode == "compiled" else {}),
+                **({"hidden_layers_floor_s": float(np.median(times["floor", n_envs]))} if mode == "eager" else {}),
             }
     return {"env": env_id, "eps": eps, "env_step_s": env_step, "env_step_rounds_s": env_steps, "n_envs": decisions}
 
@@ -134,6 +154,8 @@ def main() -> None:
     )
     for n_envs, figures in result["n_envs"].items():
         compiled = f" (compiled in {figures['compile_s']:.1f} s)" if "compile_s" in figures else ""
+        if "hidden_layers_floor_s" in figures:
+            compiled = f"; the hidden layers after the first alone {figures['hidden_layers_floor_s'] * 1e6:.0f} µs"
         print(
             f"  n_envs {n_envs}: active decision {figures['active_decision_s'] * 1e6:.0f} µs = "
             f"{figures['ratio_to_env_step']:.2f} × the env steps; at ε = {args.eps} "
