@@ -98,11 +98,16 @@ def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float, round
     rng = np.random.default_rng(0)
     states = {n_envs: rng.normal(size=(n_envs, obs_dim)).astype(np.float32) for n_envs in n_envs_list}
     compile_s: dict[str, float] = {}
+    not_compiled = None
     if compiled:
-        for n_envs in n_envs_list:  # each number of states compiles once, before anything is timed
-            start = time.perf_counter()
-            callback.select_active(scorers["compiled"], states[n_envs])
-            compile_s[str(n_envs)] = time.perf_counter() - start
+        try:
+            for n_envs in n_envs_list:  # each number of states compiles once, before anything is timed
+                start = time.perf_counter()
+                callback.select_active(scorers["compiled"], states[n_envs])
+                compile_s[str(n_envs)] = time.perf_counter() - start
+        except RuntimeError as error:  # no C++ compiler, say: the eager figures are still worth having
+            not_compiled = str(error)
+            del scorers["compiled"]
     env_steps: list[float] = []
     times: dict[tuple[str, int], list[float]] = {(mode, n): [] for mode in [*scorers, "floor"] for n in n_envs_list}
     for _ in range(rounds):  # alternating, so that a change of the machine's speed hits every figure alike
@@ -127,7 +132,10 @@ def measure(env_id: str, n_envs_list: list[int], repeats: int, eps: float, round
                 **({"compile_s": compile_s[str(n_envs)]} if mode == "compiled" else {}),
                 **({"hidden_layers_floor_s": float(np.median(times["floor", n_envs]))} if mode == "eager" else {}),
             }
-    return {"env": env_id, "eps": eps, "env_step_s": env_step, "env_step_rounds_s": env_steps, "n_envs": decisions}
+    result = {"env": env_id, "eps": eps, "env_step_s": env_step, "env_step_rounds_s": env_steps, "n_envs": decisions}
+    if not_compiled is not None:
+        result["not_compiled"] = not_compiled
+    return result
 
 
 def main() -> None:
@@ -161,6 +169,8 @@ def main() -> None:
             f"{figures['ratio_to_env_step']:.2f} × the env steps; at ε = {args.eps} "
             f"{100 * figures['expected_share_of_step']:.1f} % of a step{compiled}"
         )
+    if "not_compiled" in result:
+        print(f"  compiled: not measured ({result['not_compiled']})")
     if args.json:
         with open(args.json, "w") as file:
             json.dump(result, file, indent=1)

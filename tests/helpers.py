@@ -11,6 +11,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium import spaces
 
 #: The repository's ``benchmarks/`` folder (scripts, not a package).
@@ -19,6 +20,21 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 # ``python benchmarks/<script>.py`` because Python puts the script's folder on ``sys.path``; the same here.
 if str(BENCHMARKS) not in sys.path:
     sys.path.insert(0, str(BENCHMARKS))
+
+
+def has_cxx_compiler() -> bool:
+    """Whether ``torch.compile``'s CPU backend (inductor) finds a C++ compiler here (``cai.active_compile`` needs one)."""
+    from torch._inductor import cpp_builder
+
+    try:
+        cpp_builder.get_cpp_compiler()
+    except Exception:  # inductor's InvalidCxxCompiler, or anything else that means "none usable"
+        return False
+    return True
+
+
+#: Marks a test that compiles with inductor on the CPU.
+needs_cxx = pytest.mark.skipif(not has_cxx_compiler(), reason="torch.compile's inductor needs a C++ compiler")
 
 
 def load_benchmark(name: str) -> ModuleType:

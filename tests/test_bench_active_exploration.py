@@ -2,7 +2,7 @@
 
 import re
 
-from helpers import run_benchmark_smoke
+from helpers import has_cxx_compiler, run_benchmark_smoke
 
 
 def test_bench_active_exploration_smoke() -> None:
@@ -12,7 +12,10 @@ def test_bench_active_exploration_smoke() -> None:
     decisions = re.findall(r"n_envs (\d+): active decision (\d+) µs = ([\d.]+) × the env steps; at ε = 0.3 ([\d.]+) %", out)
     assert [n for n, *_ in decisions] == ["1", "4"]
     compiled = re.findall(r"n_envs (\d+), compiled: active decision (\d+) µs = ([\d.]+) × .*\(compiled in ([\d.]+) s", out)
-    assert [n for n, *_ in compiled] == ["1", "4"]
+    if has_cxx_compiler():
+        assert [n for n, *_ in compiled] == ["1", "4"]
+    else:  # said, not left out silently
+        assert not compiled and "compiled: not measured" in out
     for _, _, ratio, share in decisions:
         # share = ε·d / (env + ε·d) with d / env = ratio: the printed figures agree with each other.
         expected = 100 * 0.3 * float(ratio) / (1 + 0.3 * float(ratio))

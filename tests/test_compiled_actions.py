@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import TINY_RUN_OVERRIDES
+from helpers import TINY_RUN_OVERRIDES, needs_cxx
 from torch._dynamo.utils import counters
 
 from sb3_cai import training
@@ -40,6 +40,7 @@ def states_and_candidates(n_states: int, seed: int = 1) -> tuple[np.ndarray, np.
     return obs, rng.uniform(-1, 1, size=(n_states, 32, 4)).astype(np.float32)
 
 
+@needs_cxx
 @pytest.mark.parametrize(("activation", "n_states"), [("tanh", 1), ("tanh", 3), ("relu", 2)])
 def test_compiled_contributions_equal_the_eager_ones(activation: str, n_states: int) -> None:
     compiled, eager = scorer_pair(small_model(activation))
@@ -53,6 +54,7 @@ def test_compiled_contributions_equal_the_eager_ones(activation: str, n_states: 
     assert np.array_equal(got.argmax(1), want.argmax(1))
 
 
+@needs_cxx
 def test_new_weights_are_inputs_of_the_graph_not_constants() -> None:
     # A model round changes the weights in place and the input BatchNorm's running statistics: the compiled
     # decision follows both without compiling again.
@@ -82,6 +84,7 @@ def test_larger_batches_than_a_chunk_run_eagerly() -> None:
     np.testing.assert_allclose(got, scorer_pair(model)[1].action_scores(obs, candidates), rtol=1e-6, atol=1e-7)
 
 
+@needs_cxx
 def test_an_invalid_output_raises_the_eager_error() -> None:
     model = small_model()
     compiled, _ = scorer_pair(model)
@@ -106,6 +109,7 @@ def test_a_failing_compile_names_the_setting(monkeypatch: pytest.MonkeyPatch) ->
         compiled.action_scores(*states_and_candidates(1))
 
 
+@needs_cxx
 def test_copies_drop_the_graph_and_compile_again() -> None:
     # (A scorer's model, with its spectral norm, pickles only through state_dict; the compiled graph is never kept.)
     compiled, eager = scorer_pair(small_model())
@@ -129,6 +133,7 @@ def test_the_setting_reaches_the_scorer_and_refuses_non_bools() -> None:
         CAIScorer(small_model(), BOX, compile_actions="yes")  # type: ignore[arg-type]
 
 
+@needs_cxx
 def test_a_run_with_active_compile_takes_its_active_actions_from_the_graph(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
