@@ -359,9 +359,11 @@ def test_sampling_benchmark_smoke(tmp_path: Path) -> None:
     result = run_benchmark_smoke("bench_per_sampling.py")
     assert "PrioritizedHerReplayBuffer sample + update" in result.stdout
     bench = load_benchmark("bench_per_sampling")
-    figures = bench.run(episodes=20, episode_length=5, batch_size=16, repeats=3)
+    figures = bench.run(episodes=20, episode_length=5, batch_size=16, repeats=3, rounds=3)
     assert figures["transitions"] == 100
     assert all(seconds > 0 for seconds in figures["median_seconds"].values())
+    for name, rounds in figures["rounds_seconds"].items():  # the figure is the median of its rounds
+        assert len(rounds) == 3 and figures["median_seconds"][name] == sorted(rounds)[1]
     bench.main(["--smoke", "--json", str(tmp_path / "out.json")])
     assert (tmp_path / "out.json").is_file()
 
