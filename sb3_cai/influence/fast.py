@@ -442,18 +442,15 @@ class CompiledActionScores:
         """
         layers = self.batched.derived_layers()
         if self._compiled is None:
-            compiled = th.compile(self._scores, dynamic=False, fullgraph=True)
-            try:
-                scores, valid = compiled(obs, actions, layers)
-            except Exception as error:  # inductor's errors have many types; the first line says what failed
-                first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-                raise RuntimeError(
-                    f"torch.compile of the active decision failed ({type(error).__name__}: {first_line}); "
-                    "set cai.active_compile=false, or install a C++ compiler for inductor on the CPU"
-                ) from error
-            self._compiled = compiled
-        else:
+            self._compiled = th.compile(self._scores, dynamic=False, fullgraph=True)
+        try:  # a new number of states compiles at its first call, so any call can fail to compile
             scores, valid = self._compiled(obs, actions, layers)
+        except Exception as error:  # inductor's errors have many types; the first line says what failed
+            first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            raise RuntimeError(
+                f"torch.compile of the active decision failed ({type(error).__name__}: {first_line}); "
+                "set cai.active_compile=false, or install a C++ compiler for inductor on the CPU"
+            ) from error
         return scores, bool(valid)
 
 
