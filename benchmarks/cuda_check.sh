@@ -20,7 +20,7 @@ export PYTHONPATH="$SITE" PATH="$SITE/bin:$PATH" PYTHONUNBUFFERED=1
 python3 -c "import torch, sb3_cai, cai_envs; assert torch.cuda.is_available(), 'torch sees no GPU'; print('torch', torch.__version__)" || exit 1
 # The modules with CUDA tests, whole (-rs lists every skip: on a GPU none of the CUDA tests may be among them).
 python3 -m pytest -q -p no:cacheprovider -n 8 -rs tests/test_influence_kl.py tests/test_influence_scorer.py \
-    tests/test_influence_trainer.py tests/test_pipeline.py tests/test_config_schema.py 2>&1 | tee "$OUT/cuda_tests.log"
+    tests/test_influence_trainer.py tests/test_pipeline.py tests/test_config_schema.py tests/test_compiled_actions.py 2>&1 | tee "$OUT/cuda_tests.log"
 tests_status=${PIPESTATUS[0]}
 python3 benchmarks/bench_round_devices.py --json "$OUT/round_devices.json" 2>&1 | tee "$OUT/round_devices.log"
 bench_status=${PIPESTATUS[0]}

@@ -150,3 +150,15 @@ def test_a_run_with_active_compile_takes_its_active_actions_from_the_graph(
     # Active decisions from the first round (episode 10) on: ε = 0.3 of the remaining ~6 episodes' steps.
     assert len(calls) > 10 and set(calls) == {1}
     assert (run_dir / "results.csv").is_file()
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
+def test_compiled_contributions_on_cuda_equal_the_eager_ones() -> None:
+    # On a GPU the decision is a handful of kernel launches instead of ~140: the same values up to rounding.
+    model = small_model().cuda()
+    compiled = CAIScorer(model, BOX, seed=0, compile_actions=True)
+    eager = CAIScorer(model, BOX, seed=0)
+    obs, candidates = states_and_candidates(2)
+    got = compiled.action_scores(obs, candidates)
+    assert compiled.device.type == "cuda" and compiled._compiled is not None and compiled._compiled._compiled is not None
+    np.testing.assert_allclose(got, eager.action_scores(obs, candidates), rtol=1e-4, atol=1e-6)
