@@ -68,7 +68,9 @@ def test_group_cpu_seconds_counts_live_and_reaped_members(tmp_path: Path) -> Non
 
 def test_runs_take_turns_and_a_stopped_run_makes_no_progress(tmp_path: Path) -> None:
     runs = bench._smoke_runs(tmp_path)
-    turns = bench.run_slices(runs, slice_seconds=4.0, rounds=3, budget=100_000, log_dir=tmp_path)
+    # 6 s turns: under a heavy load (other tests, other processes) a smoke CAI run's model round can fill a shorter
+    # measured turn without finishing an episode.
+    turns = bench.run_slices(runs, slice_seconds=6.0, rounds=3, budget=100_000, log_dir=tmp_path)
     # stopped by SIGTERM after writing a checkpoint: the CLI's exit status 128 + 15
     assert [turn.process.returncode for turn in turns] == [143, 143]
     for turn in turns:
@@ -85,9 +87,9 @@ def test_runs_take_turns_and_a_stopped_run_makes_no_progress(tmp_path: Path) -> 
     result = bench.report(turns, warmup=1)
     her, cai = result["runs"]["smoke_her"], result["runs"]["smoke_cai-prio"]
     for figures in (her, cai):
-        # how many episodes 8 s hold depends on the load (other tests run alongside): only that it is measured
+        # how many episodes 12 s hold depends on the load (other tests run alongside): only that it is measured
         assert figures["episodes"] > 0 and figures["slices"] == 2
-        assert figures["slice_seconds"] == pytest.approx(8.0, abs=0.5)
+        assert figures["slice_seconds"] == pytest.approx(12.0, abs=0.5)
         assert figures["seconds_per_episode"] == pytest.approx(figures["slice_seconds"] / figures["episodes"])
         assert 0 < figures["cpu_seconds_per_episode"] < 3 * figures["seconds_per_episode"]
     assert her["ratio"] == 1.0
