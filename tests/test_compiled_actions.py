@@ -110,7 +110,7 @@ def test_a_failing_compile_names_the_setting(monkeypatch: pytest.MonkeyPatch) ->
 
 
 @needs_cxx
-def test_copies_drop_the_graph_and_compile_again() -> None:
+def test_copies_drop_the_graph_and_compile_again_to_the_same_bits() -> None:
     # (A scorer's model, with its spectral norm, pickles only through state_dict; the compiled graph is never kept.)
     compiled, eager = scorer_pair(small_model())
     obs, candidates = states_and_candidates(1)
@@ -120,9 +120,10 @@ def test_copies_drop_the_graph_and_compile_again() -> None:
     copied = copy.deepcopy(compiled)
     assert copied._compiled is not None and copied._compiled._compiled is None
     assert copied._compiled.batched is copied._batched  # the copy's graph will read the copy's weights
-    np.testing.assert_allclose(
-        copied.action_scores(obs, candidates), eager.action_scores(obs, candidates), rtol=1e-4, atol=1e-6
-    )
+    again = copied.action_scores(obs, candidates)
+    np.testing.assert_allclose(again, eager.action_scores(obs, candidates), rtol=1e-4, atol=1e-6)
+    # Compiled anew (as after a resume), the graph gives the same bits: a run with the setting repeats itself.
+    assert np.array_equal(again, compiled.action_scores(obs, candidates))
 
 
 def test_the_setting_reaches_the_scorer_and_refuses_non_bools() -> None:
@@ -145,11 +146,17 @@ def test_a_run_with_active_compile_takes_its_active_actions_from_the_graph(
         return original(self, obs, actions)
 
     monkeypatch.setattr(fast_module.CompiledActionScores, "__call__", counted)
-    overrides = parse_overrides([*TINY_RUN_OVERRIDES, "cai.active_compile=true", "episodes=16"])
-    run_dir = training.train(make_config("cai-all", "OneDSlide-v0", overrides), log_dir=tmp_path, verbose=0)
-    # Active decisions from the first round (episode 10) on: ε = 0.3 of the remaining ~6 episodes' steps.
-    assert len(calls) > 10 and set(calls) == {1}
-    assert (run_dir / "results.csv").is_file()
+    overrides = parse_overrides([*TINY_RUN_OVERRIDES, "cai.active_compile=true", "episodes=30"])
+    config = make_config("cai-all", "OneDSlide-v0", overrides)
+    run_dir = training.train(config, log_dir=tmp_path / "first", verbose=0)
+    # Active decisions from the first round (episode 10) on: ε = 0.3 of the remaining 20 episodes' steps.
+    assert len(calls) > 50 and set(calls) == {1}
+    # The same run again (its graph compiled anew) gives the same evaluations: the setting keeps runs repeatable.
+    again = training.train(config, log_dir=tmp_path / "again", verbose=0)
+    first_rows, again_rows = (
+        np.loadtxt(d / "results.csv", delimiter=",", skiprows=1, ndmin=2)[:, :4] for d in (run_dir, again)
+    )
+    assert first_rows[:, 0].tolist() == [10, 20, 30] and np.array_equal(first_rows, again_rows)
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
