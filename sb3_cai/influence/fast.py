@@ -111,7 +111,7 @@ class BatchedForward:
         """
         self.check_inputs(obs, actions)
         buffers = None if workspace is None else self._check_workspace(workspace, actions.shape[0] * actions.shape[1], obs)
-        return self.query(obs, actions, self._cached_layers(), buffers)
+        return self.query(obs, actions, self.derived_layers(), buffers)
 
     def check_inputs(self, obs: th.Tensor, actions: th.Tensor) -> None:
         """
@@ -260,14 +260,9 @@ class BatchedForward:
         return tuple((tensor.data_ptr(), tensor._version) for tensor in self._tensors)
 
     def derived_layers(self) -> list[tuple[th.Tensor, ...]]:
-        """The weights :meth:`query` takes, derived from the model's parameters and buffers now (cached inside
-        :meth:`weights_cached` without autograd, see the class docstring)."""
-        return self._cached_layers()
-
-    def _cached_layers(self) -> list[tuple[th.Tensor, ...]]:
-        """:meth:`_layers_now`, computed once per :meth:`weights_cached` context when autograd is off, and kept for
-        later contexts until the parameters change (an active action scores one state per call: recomputing the
-        derived weights each time would cost more than the forward pass)."""
+        """The weights :meth:`query` takes: :meth:`_layers_now`, computed once per :meth:`weights_cached` context when
+        autograd is off, and kept for later contexts until the parameters change (an active action scores one state
+        per call: recomputing the derived weights each time would cost more than the forward pass)."""
         if self._cache_depth == 0 or th.is_grad_enabled():
             return self._layers_now()
         versions = self._parameter_versions()

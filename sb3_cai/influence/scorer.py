@@ -226,12 +226,18 @@ class CAIScorer:
             obs, lambda o, a: kl_to_mixture_no_grad(*self._predict(o, a), self.approx), candidates=candidates
         )
 
+    def _as_tensors(self, obs: np.ndarray, actions: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
+        """Observations and actions as tensors in the scorer's dtype on its device."""
+        return (
+            th.as_tensor(obs, device=self.device).to(self.dtype),
+            th.as_tensor(actions, device=self.device).to(self.dtype),
+        )
+
     def _compiled_action_scores(self, obs: np.ndarray, candidates: np.ndarray) -> np.ndarray | None:
         """:meth:`action_scores` of one chunk through the compiled graph; ``None`` where an output check failed (the
         eager path then raises the error that names it)."""
         assert self._compiled is not None and self._batched is not None
-        obs_t = th.as_tensor(obs, device=self.device).to(self.dtype)
-        actions_t = th.as_tensor(candidates, device=self.device).to(self.dtype)
+        obs_t, actions_t = self._as_tensors(obs, candidates)
         with module_mode(self.model, False, self._submodules), self._batched.weights_cached(), th.inference_mode():
             self._batched.check_inputs(obs_t, actions_t)
             scores, valid = self._compiled(obs_t, actions_t)
@@ -277,8 +283,7 @@ class CAIScorer:
         def inputs(start: int, stop: int) -> tuple[th.Tensor, th.Tensor]:
             # Drawn here, in chunk order, so that the actions do not depend on the number of threads.
             actions = self.sample_actions(stop - start) if candidates is None else candidates[start:stop]
-            obs_t = th.as_tensor(obs[start:stop], device=self.device).to(self.dtype)
-            return obs_t, th.as_tensor(actions, device=self.device).to(self.dtype)
+            return self._as_tensors(obs[start:stop], actions)
 
         def evaluate(obs_t: th.Tensor, actions_t: th.Tensor) -> np.ndarray:
             with th.inference_mode():  # thread-local: entered by whichever thread computes the chunk
