@@ -31,7 +31,7 @@ from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.config import CAISettings, check_exploration_probabilities, check_round_lag, check_setting
 from sb3_cai.exploration import SampleActionHook
 from sb3_cai.influence.model import CAIModel
-from sb3_cai.influence.pipeline import PendingRound, RoundRequest, RoundWorker, replay_delta, to_cpu
+from sb3_cai.influence.pipeline import PendingRound, PipelinedRounds
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.random_state import generator_state, own_generator, set_generator_state
@@ -42,6 +42,16 @@ __all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIDiagnosticsCallback"
 
 #: Version of the file written by :meth:`CAIModelTrainingCallback.save`.
 _STATE_FORMAT = 2
+#: The counters of :class:`CAIModelTrainingCallback` that its file keeps (ints and floats; a missing one loads as 0).
+_COUNTERS = (
+    "n_episodes",
+    "n_rounds",
+    "last_full_rescore_episodes",
+    "train_seconds",
+    "rescore_seconds",
+    "wait_seconds",
+    "worker_cpu_seconds",
+)
 
 
 @runtime_checkable
@@ -194,9 +204,8 @@ class CAIModelTrainingCallback(BaseCallback):
         self._state_providers: dict[str, Callable[[], dict[str, Any]]] = {}
         #: What :meth:`load` read for the companions (each takes its own entry).
         self.loaded_companion_state: dict[str, dict[str, Any]] = {}
-        #: The pipelined round that started and has not taken effect yet, and the worker that runs rounds.
-        self.pending_round: PendingRound | None = None
-        self._worker: RoundWorker | None = None
+        #: The main process's side of pipelined rounds (the worker and the round that has not taken effect yet).
+        self.pipelined = PipelinedRounds(self.round_lag)
 
     def register_state(self, name: str, provide: Callable[[], dict[str, Any]]) -> None:
         """Save a companion's state in this callback's file (:class:`CAIDiagnosticsCallback`'s window of labelled
@@ -207,6 +216,11 @@ class CAIModelTrainingCallback(BaseCallback):
         :param provide: returns the state (tensors and plain data, for ``weights_only`` loading)
         """
         self._state_providers[name] = provide
+
+    @property
+    def pending_round(self) -> PendingRound | None:
+        """The pipelined round that started and has not taken effect yet (``None`` with synchronous rounds)."""
+        return self.pipelined.pending
 
     # ------------------------------------------------------------------ setup
 
@@ -291,8 +305,8 @@ class CAIModelTrainingCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._episodes_at_last_check = self.n_episodes
-        if self.pipeline and self._worker is None:
-            self._worker = RoundWorker()  # started now, so that it is up by the first round
+        if self.pipeline:
+            self.pipelined.open()
         if self.n_rounds > 0:
             # Resumed (or a second learn()): the model is trained, so the buffer scores with it.
             assert self.scorer is not None
@@ -316,11 +330,7 @@ class CAIModelTrainingCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         # The worker lives as long as learn(); a round in flight is finished now and takes effect when it is due.
-        if self.pending_round is not None and self.pending_round.result is None:
-            self._collect()
-        if self._worker is not None:
-            self._worker.close()
-            self._worker = None
+        self.pipelined.close()
 
     # ------------------------------------------------------------------ rounds
 
@@ -400,116 +410,52 @@ class CAIModelTrainingCallback(BaseCallback):
     # ------------------------------------------------------------------ pipelined rounds
 
     def _start_round(self, episode_index: int, n_batches: int) -> None:
-        """Send the round to the worker; it takes effect at ``n_episodes + round_lag`` (see :meth:`_hand_over_if_due`)."""
+        """Send the round to the worker with the decisions a synchronous round would make now (it will be number
+        ``n_rounds + 1``); it takes effect ``round_lag`` episodes later (see :meth:`_hand_over_if_due`)."""
         assert self.trainer is not None and isinstance(self.scorer, CAIScorer) and isinstance(self.cai_model, CAIModel)
         if self.pending_round is not None:  # several envs can cross the next round before the last one was due
             self._hand_over()
-        if self._worker is None:
-            self._worker = RoundWorker()
-        buffer = self.buffer
-        table = buffer.episode_scores()
-        n_table = int(table.lengths.shape[0])
-        # The decisions of a synchronous round, made now: the round will be number n_rounds + 1.
-        first_round = self.n_rounds == 0
         full = self._full_rescore_due(self.n_rounds + 1)
-        first = 0 if full or self.rescore_newest_only is None else max(n_table - self.rescore_newest_only, 0)
-        # The rescoring draws K candidates per state from the scorer's stream; the main process skips past them.
-        rng = self.scorer.rng
-        before = generator_state(rng)
-        draws = int(table.lengths[first:].sum()) * self.scorer.n_actions * self.scorer.action_dim
-        rng.bit_generator.advance(draws)  # type: ignore[attr-defined]  # checked in build(): PCG64 and its kin
-        request = RoundRequest(
-            model_kwargs=self.cai_model.get_constructor_kwargs(),
-            model_state=to_cpu(self.cai_model.state_dict()),
-            trainer_kwargs=self.trainer.replica_kwargs(),
-            optimizer_state=to_cpu(self.trainer.optimizer.state_dict()),
-            trainer_rng_states={
-                "trainer": generator_state(self.trainer.rng),
-                "trainer_pool": generator_state(self.trainer.pool_rng),
-            },
-            n_updates=self.trainer.n_updates,
+        self.pipelined.start(
+            self.cai_model,
+            self.trainer,
+            self.scorer,
+            self.buffer,
+            self.n_episodes,
             n_batches=n_batches,
             recent_fraction=self.schedule.recent_fraction(episode_index),
             recent_episodes=self.schedule.recent_episodes,
             settings=self.round_settings,
-            rescore_first=first,
-            skip_rescore_if_unchanged=not first_round,
-            scorer_kwargs=self.scorer.replica_kwargs(),
-            scorer_rng_state=before,
-            score_batch_size=buffer.score_batch_size,
-            device=str(self.trainer.device),
-            delta=replay_delta(buffer, self._worker.mirror_id),
+            rescore_newest=None if full else self.rescore_newest_only,
+            first_round=self.n_rounds == 0,
         )
-        self._worker.submit(request)
-        newest_id = int(table.episode_ids[-1]) if n_table else -1
-        self.pending_round = PendingRound(
-            self.n_episodes, self.n_episodes + self.round_lag, newest_id, full, before, generator_state(rng)
-        )
-
-    def _collect(self) -> float:
-        """Wait for the round in flight and keep its result in :attr:`pending_round`; returns the seconds waited."""
-        assert self.pending_round is not None and self._worker is not None
-        start = time.perf_counter()
-        self.pending_round.result = self._worker.result()
-        return time.perf_counter() - start
 
     def _hand_over_if_due(self) -> None:
-        if self.pending_round is not None and self.n_episodes >= self.pending_round.due_episodes:
+        if self.pipelined.due(self.n_episodes):
             self._hand_over()
 
     def _hand_over(self) -> None:
-        """Put the pending round's weights, trainer state and scores into effect (waiting for it if needed)."""
-        assert self.pending_round is not None and self.trainer is not None and self.cai_model is not None
-        assert self.scorer is not None
-        pending = self.pending_round
-        wait_seconds = self._collect() if pending.result is None else 0.0
-        result = pending.result
+        """Put the pending round into effect (:meth:`PipelinedRounds.hand_over`), count and log it."""
+        assert self.trainer is not None and isinstance(self.scorer, CAIScorer) and isinstance(self.cai_model, CAIModel)
+        handed = self.pipelined.hand_over(self.cai_model, self.trainer, self.scorer, self.buffer)
+        pending, result = handed.pending, handed.pending.result
         assert result is not None
-        self.pending_round = None
-        self.cai_model.load_state_dict(result.model_state)
-        self.trainer.load_optimizer_state(result.optimizer_state)
-        set_generator_state(self.trainer.rng, result.trainer_rng_states["trainer"])
-        set_generator_state(self.trainer.pool_rng, result.trainer_rng_states["trainer_pool"])
-        self.trainer.n_updates = result.n_updates
         self.n_rounds += 1
-        buffer = self.buffer
-        buffer.set_score_fn(self.scorer)
-        start = time.perf_counter()
-        n_rescored = 0
-        if result.did_rescore:
-            rescored = result.rescored
-            n_rescored = buffer.store_scores(
-                rescored["start_rows"], rescored["env_indices"], rescored["lengths"], rescored["episode_ids"], result.scores
-            )
-            # Episodes finished since the round started were scored with the old model: rescore them with the new one.
-            # Left with the old scores they would rank apart from the rest (a newer model scores higher as it learns)
-            # and the newest data would be sampled too little until the next round.
-            newer = int(np.count_nonzero(buffer.episode_scores().episode_ids > pending.newest_id))
-            if newer > 0:
-                n_rescored += buffer.rescore(self.scorer, newest_episodes=newer)
-            if pending.full:
-                self.last_full_rescore_episodes = pending.submitted_episodes
-        elif generator_state(self.scorer.rng) == pending.scorer_state_after:
-            # Nothing rescored and nothing drawn since the start: leave the stream where a synchronous round would.
-            set_generator_state(self.scorer.rng, pending.scorer_state_before)
-        main_rescore_seconds = time.perf_counter() - start
-        self.rescored_transitions += n_rescored
+        if result.did_rescore and pending.full:
+            self.last_full_rescore_episodes = pending.submitted_episodes
+        rescore_seconds = result.rescore_seconds + handed.main_rescore_seconds
+        self.rescored_transitions += handed.n_rescored
         self.train_seconds += result.train_seconds
-        self.rescore_seconds += result.rescore_seconds + main_rescore_seconds
-        self.wait_seconds += wait_seconds
+        self.rescore_seconds += rescore_seconds
+        self.wait_seconds += handed.wait_seconds
         self.worker_cpu_seconds += result.cpu_seconds
         extra = {
             "started_episodes": float(pending.submitted_episodes),
-            "wait_seconds": wait_seconds,
+            "wait_seconds": handed.wait_seconds,
             "worker_cpu_seconds": result.cpu_seconds,
         }
         self._record_round(
-            max(pending.submitted_episodes - 1, 0),
-            result.fit,
-            result.train_seconds,
-            result.rescore_seconds + main_rescore_seconds,
-            n_rescored,
-            extra,
+            max(pending.submitted_episodes - 1, 0), result.fit, result.train_seconds, rescore_seconds, handed.n_rescored, extra
         )
 
     def _timed_rescore(self, full: bool) -> tuple[int, float]:
@@ -544,22 +490,14 @@ class CAIModelTrainingCallback(BaseCallback):
             raise RuntimeError("Nothing to save: the CAI model is built on the first learn() (or pass cai_model=...)")
         optimizer = getattr(self.trainer, "optimizer", None)
         if self.pending_round is not None and self.pending_round.result is None:
-            self._collect()  # a round in flight is saved with its result, which takes effect when it is due
+            self.pipelined.collect()  # a round in flight is saved with its result, which takes effect when it is due
         state = {
             "format": _STATE_FORMAT,
             "model_kwargs": self.cai_model.get_constructor_kwargs(),
             "model_state": self.cai_model.state_dict(),
             "optimizer_state": optimizer.state_dict() if optimizer is not None else self._pending_optimizer_state,
             "schedule": self.schedule.to_dict(),
-            "counters": {
-                "n_episodes": self.n_episodes,
-                "n_rounds": self.n_rounds,
-                "last_full_rescore_episodes": self.last_full_rescore_episodes,
-                "train_seconds": self.train_seconds,
-                "rescore_seconds": self.rescore_seconds,
-                "wait_seconds": self.wait_seconds,
-                "worker_cpu_seconds": self.worker_cpu_seconds,
-            },
+            "counters": {name: getattr(self, name) for name in _COUNTERS},
             "pending_round": self.pending_round.to_state() if self.pending_round is not None else None,
             # JSON: the bit-generator states hold 128-bit integers, which weights_only loading does not accept.
             "rng_states": json.dumps({name: generator_state(rng) for name, rng in self._generators().items()}),
@@ -590,16 +528,10 @@ class CAIModelTrainingCallback(BaseCallback):
         self.loaded_companion_state = dict(state.get("companions", {}))
         if load_schedule:
             self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
-        counters = state["counters"]
-        self.n_episodes = int(counters["n_episodes"])
-        self.n_rounds = int(counters["n_rounds"])
-        self.last_full_rescore_episodes = int(counters["last_full_rescore_episodes"])
-        self.train_seconds = float(counters["train_seconds"])
-        self.rescore_seconds = float(counters["rescore_seconds"])
-        self.wait_seconds = float(counters.get("wait_seconds", 0.0))
-        self.worker_cpu_seconds = float(counters.get("worker_cpu_seconds", 0.0))
+        for name in _COUNTERS:  # each keeps the type it has (int or float); files from before the pipeline lack two
+            setattr(self, name, type(getattr(self, name))(state["counters"].get(name, 0)))
         pending = state.get("pending_round")
-        self.pending_round = PendingRound.from_state(pending) if pending is not None else None
+        self.pipelined.pending = PendingRound.from_state(pending) if pending is not None else None
         self._episodes_at_last_check = self.n_episodes
         return self
 

@@ -16,7 +16,8 @@ fixed number of episodes after the round started (``cai.round_lag``), waiting fo
   one exactly.
 
 :func:`run_round` is the round itself, a pure function of a :class:`RoundRequest` and the mirror;
-:class:`RoundWorker` runs it in a spawned process.
+:class:`RoundWorker` runs it in a spawned process; :class:`PipelinedRounds` is the main process's side (start a round,
+put it into effect when it is due), which :class:`~sb3_cai.callbacks.CAIModelTrainingCallback` drives.
 """
 
 import contextlib
@@ -36,10 +37,12 @@ from sb3_cai.episodes import EpisodeTable, episode_cells
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
-from sb3_cai.random_state import set_generator_state
+from sb3_cai.random_state import generator_state, set_generator_state
 
 __all__ = [
+    "HandOver",
     "PendingRound",
+    "PipelinedRounds",
     "ReplayDelta",
     "ReplayMirror",
     "RoundRequest",
@@ -329,6 +332,30 @@ def to_cpu(value: Any) -> Any:
     return value
 
 
+def trainer_rng_states(trainer: CAIModelTrainer) -> dict[str, Any]:
+    """The states of the trainer's minibatch and pool generators (they travel with a round and come back with it).
+
+    :param trainer: the trainer
+    """
+    return {"trainer": generator_state(trainer.rng), "trainer_pool": generator_state(trainer.pool_rng)}
+
+
+def load_trainer_state(
+    trainer: CAIModelTrainer, optimizer_state: dict[str, Any], rng_states: dict[str, Any], n_updates: int
+) -> None:
+    """Put a trainer where a round left (or found) it: Adam's state, the generators and the update counter.
+
+    :param trainer: the trainer to change
+    :param optimizer_state: Adam's ``state_dict``
+    :param rng_states: from :func:`trainer_rng_states`
+    :param n_updates: the update counter
+    """
+    trainer.load_optimizer_state(optimizer_state)
+    set_generator_state(trainer.rng, rng_states["trainer"])
+    set_generator_state(trainer.pool_rng, rng_states["trainer_pool"])
+    trainer.n_updates = n_updates
+
+
 def run_round(request: RoundRequest, mirror: ReplayMirror) -> RoundResult:
     """
     One model round on the mirror: rebuild model and trainer from the request, train, rescore, return the state.
@@ -341,10 +368,7 @@ def run_round(request: RoundRequest, mirror: ReplayMirror) -> RoundResult:
     model = CAIModel.from_kwargs(request.model_kwargs)
     model.load_state_dict(request.model_state)
     trainer = CAIModelTrainer(model, device=request.device, **request.trainer_kwargs)
-    trainer.load_optimizer_state(request.optimizer_state)
-    set_generator_state(trainer.rng, request.trainer_rng_states["trainer"])
-    set_generator_state(trainer.pool_rng, request.trainer_rng_states["trainer_pool"])
-    trainer.n_updates = request.n_updates
+    load_trainer_state(trainer, request.optimizer_state, request.trainer_rng_states, request.n_updates)
 
     start = time.perf_counter()
     fit = trainer.train_round(mirror, request.n_batches, request.recent_fraction, request.recent_episodes, request.settings)
@@ -371,7 +395,7 @@ def run_round(request: RoundRequest, mirror: ReplayMirror) -> RoundResult:
     return RoundResult(
         to_cpu(model.state_dict()),
         to_cpu(trainer.optimizer.state_dict()),
-        {"trainer": dict(trainer.rng.bit_generator.state), "trainer_pool": dict(trainer.pool_rng.bit_generator.state)},
+        trainer_rng_states(trainer),
         trainer.n_updates,
         fit,
         train_seconds,
@@ -480,3 +504,166 @@ class RoundWorker:
                 self._process.join()
         self._connection.close()
         self._in_flight = False
+
+
+@dataclass
+class HandOver:
+    """
+    What putting a pipelined round into effect did (for the callback's counters and log).
+
+    :param pending: the round, with its result
+    :param wait_seconds: seconds the main process waited for the worker
+    :param n_rescored: transitions that got new scores (the worker's and the episodes finished since the start)
+    :param main_rescore_seconds: seconds the main process spent storing and rescoring
+    """
+
+    pending: PendingRound
+    wait_seconds: float
+    n_rescored: int
+    main_rescore_seconds: float
+
+
+class PipelinedRounds:
+    """
+    The main process's side of pipelined rounds: :meth:`start` sends a round to the worker with the state a
+    synchronous round would start from; once :attr:`round_lag` more episodes have finished (:meth:`due`),
+    :meth:`hand_over` puts its weights, trainer state and scores into effect, waiting for the worker if it is not done.
+
+    :param round_lag: finished episodes between the start of a round and its hand-over
+    """
+
+    def __init__(self, round_lag: int) -> None:
+        self.round_lag = round_lag
+        #: The round that started and has not taken effect yet (with its result once taken from the worker).
+        self.pending: PendingRound | None = None
+        self._worker: RoundWorker | None = None
+
+    def open(self) -> None:
+        """Start the worker process unless it runs (at the start of ``learn()``, so that it is up by the first round)."""
+        if self._worker is None:
+            self._worker = RoundWorker()
+
+    def close(self) -> None:
+        """Take the result of a round in flight (it still takes effect when it is due) and stop the worker."""
+        if self.pending is not None and self.pending.result is None:
+            self.collect()
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
+
+    def due(self, n_episodes: int) -> bool:
+        """Whether a pending round takes effect at ``n_episodes`` finished episodes.
+
+        :param n_episodes: finished episodes so far
+        """
+        return self.pending is not None and n_episodes >= self.pending.due_episodes
+
+    def collect(self) -> float:
+        """Wait for the round in flight and keep its result in :attr:`pending`; returns the seconds waited."""
+        assert self.pending is not None and self._worker is not None
+        start = time.perf_counter()
+        self.pending.result = self._worker.result()
+        return time.perf_counter() - start
+
+    def start(
+        self,
+        model: CAIModel,
+        trainer: CAIModelTrainer,
+        scorer: CAIScorer,
+        buffer: Any,
+        n_episodes: int,
+        *,
+        n_batches: int,
+        recent_fraction: float,
+        recent_episodes: int,
+        settings: RoundSettings,
+        rescore_newest: int | None,
+        first_round: bool,
+    ) -> None:
+        """
+        Send a round to the worker; it takes effect at ``n_episodes + round_lag`` finished episodes.
+
+        :param model: the forward model as it is now
+        :param trainer: its trainer (its state travels with the round)
+        :param scorer: the scorer; its generator skips the draws the worker's rescoring makes
+        :param buffer: the :class:`~sb3_cai.buffers.CAIHerReplayBuffer`
+        :param n_episodes: finished episodes now
+        :param n_batches: minibatches of the round
+        :param recent_fraction: share of each minibatch from the newest episodes
+        :param recent_episodes: size of the recent pool
+        :param settings: early stopping and what a round keeps
+        :param rescore_newest: rescore the newest this many episodes after training; ``None``: the whole buffer
+        :param first_round: whether this is the model's first round (it rescores even if the model comes back unchanged)
+        """
+        if self.pending is not None:
+            raise RuntimeError("a pipelined round is pending: hand it over first")
+        self.open()
+        assert self._worker is not None
+        table = buffer.episode_scores()
+        n_table = int(table.lengths.shape[0])
+        first = 0 if rescore_newest is None else max(n_table - rescore_newest, 0)
+        # The rescoring draws K candidates per state from the scorer's stream; the main process skips past them.
+        rng = scorer.rng
+        before = generator_state(rng)
+        draws = int(table.lengths[first:].sum()) * scorer.n_actions * scorer.action_dim
+        rng.bit_generator.advance(draws)  # type: ignore[attr-defined]  # PCG64 and its kin (checked by the callback)
+        request = RoundRequest(
+            model_kwargs=model.get_constructor_kwargs(),
+            model_state=to_cpu(model.state_dict()),
+            trainer_kwargs=trainer.replica_kwargs(),
+            optimizer_state=to_cpu(trainer.optimizer.state_dict()),
+            trainer_rng_states=trainer_rng_states(trainer),
+            n_updates=trainer.n_updates,
+            n_batches=n_batches,
+            recent_fraction=recent_fraction,
+            recent_episodes=recent_episodes,
+            settings=settings,
+            rescore_first=first,
+            skip_rescore_if_unchanged=not first_round,
+            scorer_kwargs=scorer.replica_kwargs(),
+            scorer_rng_state=before,
+            score_batch_size=buffer.score_batch_size,
+            device=str(trainer.device),
+            delta=replay_delta(buffer, self._worker.mirror_id),
+        )
+        self._worker.submit(request)
+        newest_id = int(table.episode_ids[-1]) if n_table else -1
+        full = rescore_newest is None
+        self.pending = PendingRound(n_episodes, n_episodes + self.round_lag, newest_id, full, before, generator_state(rng))
+
+    def hand_over(self, model: CAIModel, trainer: CAIModelTrainer, scorer: CAIScorer, buffer: Any) -> HandOver:
+        """
+        Put the pending round into effect: the model's weights, the trainer's state, the scorer on the buffer and the
+        new scores (waiting for the worker if needed).
+
+        :param model: the forward model (its weights are replaced)
+        :param trainer: its trainer
+        :param scorer: the scorer (attached to the buffer; it rescores the episodes finished since the round started)
+        :param buffer: the :class:`~sb3_cai.buffers.CAIHerReplayBuffer`
+        """
+        pending = self.pending
+        assert pending is not None, "no pipelined round is pending"
+        wait_seconds = self.collect() if pending.result is None else 0.0
+        result = pending.result
+        assert result is not None
+        self.pending = None
+        model.load_state_dict(result.model_state)
+        load_trainer_state(trainer, result.optimizer_state, result.trainer_rng_states, result.n_updates)
+        buffer.set_score_fn(scorer)
+        start = time.perf_counter()
+        n_rescored = 0
+        if result.did_rescore:
+            rescored = result.rescored
+            n_rescored = buffer.store_scores(
+                rescored["start_rows"], rescored["env_indices"], rescored["lengths"], rescored["episode_ids"], result.scores
+            )
+            # Episodes finished since the round started were scored with the old model: rescore them with the new one.
+            # Left with the old scores they would rank apart from the rest (a newer model scores higher as it learns)
+            # and the newest data would be sampled too little until the next round.
+            newer = int(np.count_nonzero(buffer.episode_scores().episode_ids > pending.newest_id))
+            if newer > 0:
+                n_rescored += buffer.rescore(scorer, newest_episodes=newer)
+        elif generator_state(scorer.rng) == pending.scorer_state_after:
+            # Nothing rescored and nothing drawn since the start: leave the stream where a synchronous round would.
+            set_generator_state(scorer.rng, pending.scorer_state_before)
+        return HandOver(pending, wait_seconds, int(n_rescored), time.perf_counter() - start)
