@@ -20,7 +20,7 @@ from sb3_cai.buffers import CAIHerReplayBuffer
 from sb3_cai.config import ConfigError, parse_overrides
 from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_transition_indices, valid_transition_indices
 from sb3_cai.influence.model import CAIModel
-from sb3_cai.influence.pipeline import ReplayMirror, RoundWorker, replay_delta
+from sb3_cai.influence.pipeline import PendingRound, PipelinedRounds, ReplayMirror, RoundWorker, replay_delta
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.presets import make_config
 
@@ -214,6 +214,29 @@ def test_worker_reports_a_failed_round_and_a_dead_worker() -> None:
             worker.result()
     finally:
         worker.close()
+
+
+def test_a_round_is_due_at_its_lag_and_a_second_one_waits_for_the_hand_over() -> None:
+    rounds = PipelinedRounds(round_lag=3)
+    assert not rounds.due(10**6)  # nothing pending
+    rounds.close()  # nothing started: no worker to stop, no round to wait for
+    rounds.pending = PendingRound(10, 13, 9, True, {}, {})
+    assert not rounds.due(12) and rounds.due(13) and rounds.due(14)
+    settings = RoundSettings()
+    with pytest.raises(RuntimeError, match="a pipelined round is pending: hand it over first"):
+        rounds.start(
+            None,
+            None,
+            None,
+            None,
+            13,
+            n_batches=1,
+            recent_fraction=0.0,
+            recent_episodes=1,  # type: ignore[arg-type]
+            settings=settings,
+            rescore_newest=None,
+            first_round=False,
+        )
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
