@@ -42,7 +42,7 @@ __all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIDiagnosticsCallback"
 
 #: Version of the file written by :meth:`CAIModelTrainingCallback.save`.
 _STATE_FORMAT = 2
-#: The counters of :class:`CAIModelTrainingCallback` that its file keeps (ints and floats; a missing one loads as 0).
+#: The counters of :class:`CAIModelTrainingCallback` that its file keeps (ints and floats).
 _COUNTERS = (
     "n_episodes",
     "n_rounds",
@@ -52,6 +52,8 @@ _COUNTERS = (
     "wait_seconds",
     "worker_cpu_seconds",
 )
+#: The counters that came with the pipelined rounds: files written before them lack these two, which load as 0.
+_PIPELINE_COUNTERS = ("wait_seconds", "worker_cpu_seconds")
 
 
 @runtime_checkable
@@ -528,8 +530,10 @@ class CAIModelTrainingCallback(BaseCallback):
         self.loaded_companion_state = dict(state.get("companions", {}))
         if load_schedule:
             self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
-        for name in _COUNTERS:  # each keeps the type it has (int or float); files from before the pipeline lack two
-            setattr(self, name, type(getattr(self, name))(state["counters"].get(name, 0)))
+        counters = state["counters"]
+        for name in _COUNTERS:  # each keeps the type it has (int or float)
+            value = counters.get(name, 0) if name in _PIPELINE_COUNTERS else counters[name]
+            setattr(self, name, type(getattr(self, name))(value))
         pending = state.get("pending_round")
         self.pipelined.pending = PendingRound.from_state(pending) if pending is not None else None
         self._episodes_at_last_check = self.n_episodes
