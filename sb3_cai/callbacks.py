@@ -42,6 +42,8 @@ __all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIDiagnosticsCallback"
 
 #: Version of the file written by :meth:`CAIModelTrainingCallback.save`.
 _STATE_FORMAT = 2
+#: The counters that came with the pipelined rounds: files written before them lack these two, which load as 0.
+_PIPELINE_COUNTERS = ("wait_seconds", "worker_cpu_seconds")
 #: The counters of :class:`CAIModelTrainingCallback` that its file keeps (ints and floats).
 _COUNTERS = (
     "n_episodes",
@@ -49,11 +51,8 @@ _COUNTERS = (
     "last_full_rescore_episodes",
     "train_seconds",
     "rescore_seconds",
-    "wait_seconds",
-    "worker_cpu_seconds",
+    *_PIPELINE_COUNTERS,
 )
-#: The counters that came with the pipelined rounds: files written before them lack these two, which load as 0.
-_PIPELINE_COUNTERS = ("wait_seconds", "worker_cpu_seconds")
 
 
 @runtime_checkable
