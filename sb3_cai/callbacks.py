@@ -42,8 +42,8 @@ __all__ = ["ActionScorer", "ActiveExplorationCallback", "CAIDiagnosticsCallback"
 
 #: Version of the file written by :meth:`CAIModelTrainingCallback.save`.
 _STATE_FORMAT = 2
-#: The counters that came with the pipelined rounds: files written before them lack these two, which load as 0.
-_PIPELINE_COUNTERS = ("wait_seconds", "worker_cpu_seconds")
+#: Counters added after the first files of this format were written: a file that lacks one loads it as 0.
+_LATER_COUNTERS = ("wait_seconds", "worker_cpu_seconds", "rescored_transitions")
 #: The counters of :class:`CAIModelTrainingCallback` that its file keeps (ints and floats).
 _COUNTERS = (
     "n_episodes",
@@ -51,7 +51,7 @@ _COUNTERS = (
     "last_full_rescore_episodes",
     "train_seconds",
     "rescore_seconds",
-    *_PIPELINE_COUNTERS,
+    *_LATER_COUNTERS,
 )
 
 
@@ -530,9 +530,11 @@ class CAIModelTrainingCallback(BaseCallback):
         if load_schedule:
             self.schedule = CAITrainingSchedule.from_dict(state["schedule"])
         counters = state["counters"]
+        missing = [name for name in _COUNTERS if name not in counters and name not in _LATER_COUNTERS]
+        if missing:
+            raise ValueError(f"{path} lacks the counters {', '.join(missing)}: it is not a complete state file")
         for name in _COUNTERS:  # each keeps the type it has (int or float)
-            value = counters.get(name, 0) if name in _PIPELINE_COUNTERS else counters[name]
-            setattr(self, name, type(getattr(self, name))(value))
+            setattr(self, name, type(getattr(self, name))(counters.get(name, 0)))
         pending = state.get("pending_round")
         self.pipelined.pending = PendingRound.from_state(pending) if pending is not None else None
         self._episodes_at_last_check = self.n_episodes

@@ -607,6 +607,7 @@ def test_save_load_resume(tmp_path: Path) -> None:
     resumed_cb = CAIModelTrainingCallback(seed=1).load(tmp_path / "cai_model.pt")
     assert resumed_cb.schedule == training.schedule
     assert (resumed_cb.n_episodes, resumed_cb.n_rounds) == (training.n_episodes, training.n_rounds)
+    assert resumed_cb.rescored_transitions == training.rescored_transitions > 0
     assert training.cai_model is not None and resumed_cb.cai_model is not None
     for key, value in training.cai_model.state_dict().items():
         th.testing.assert_close(resumed_cb.cai_model.state_dict()[key], value)
@@ -625,6 +626,24 @@ def test_save_load_resume(tmp_path: Path) -> None:
     steps = [s["step"] for s in resumed_cb.trainer.optimizer.state_dict()["state"].values()]
     assert float(steps[0]) == float(training.trainer.optimizer.state_dict()["state"][0]["step"]) + 20 * len(spy.records)
     assert resumed.replay_buffer.score_fn is resumed_cb.scorer  # type: ignore[union-attr]
+
+
+def test_a_file_without_the_later_counters_loads_them_as_zero(tmp_path: Path) -> None:
+    training = CAIModelTrainingCallback(schedule=tiny_schedule(), model_kwargs=dict(hidden_sizes=(16, 16)), seed=0)
+    make_ddpg(make_vec_env()).learn(10 * MAX_STEPS, callback=training)
+    training.save(tmp_path / "cai_model.pt")
+    state = th.load(tmp_path / "cai_model.pt", weights_only=True)
+    for name in ("wait_seconds", "worker_cpu_seconds", "rescored_transitions"):  # what older files lack
+        del state["counters"][name]
+    th.save(state, tmp_path / "older.pt")
+    resumed = CAIModelTrainingCallback().load(tmp_path / "older.pt")
+    assert resumed.rescored_transitions == 0 and isinstance(resumed.rescored_transitions, int)
+    assert resumed.wait_seconds == 0.0 and resumed.worker_cpu_seconds == 0.0
+    assert (resumed.n_episodes, resumed.n_rounds) == (training.n_episodes, training.n_rounds)
+    del state["counters"]["n_rounds"]  # a counter every file has is required
+    th.save(state, tmp_path / "broken.pt")
+    with pytest.raises(ValueError, match="lacks the counters n_rounds"):
+        CAIModelTrainingCallback().load(tmp_path / "broken.pt")
 
 
 def test_save_before_build_raises(tmp_path: Path) -> None:
