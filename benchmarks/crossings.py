@@ -26,6 +26,13 @@ episode, success``: runs whose folders are gone)::
         --env FetchPush-v4 --json /tmp/fetchpush_crossings.json
     python benchmarks/crossings.py results/sample_efficiency/OneDSlide-v0_success.csv --env OneDSlide-v0
     python benchmarks/crossings.py results/default_run/runs results/default_run/screening  # sb3-cai train --run-name s0
+
+``--budget N`` compares arms at one budget: every run is read up to episode ``N`` (a run that got past it "was cut at
+the common budget"; one that ended earlier says where, "stopped at 4,600 of 7,000"), e.g. the replay baselines and
+the paper's procedure at 7,000 episodes, the shortest run among them::
+
+    python benchmarks/crossings.py results/sample_efficiency_pickandplace results/replay_baselines_pickandplace \
+        results/paper_procedure_pickandplace --env FetchPickAndPlace-v4 --budget 7000
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ import argparse
 import csv
 import json
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +68,7 @@ class Run:
     :param stop_at_success: ``eval.stop_at_success`` of its ``config.yaml``.
     :param stop_consecutive: ``eval.stop_consecutive`` of its ``config.yaml``.
     :param marked_stopped: Its checkpoint's ``state.json`` marks a stop at success.
+    :param cut_at_budget: Set by :func:`cut_at` on a run that went past a common budget: that budget.
     """
 
     env: str
@@ -72,6 +80,7 @@ class Run:
     stop_at_success: float | None = None
     stop_consecutive: int = 1
     marked_stopped: bool = False
+    cut_at_budget: int | None = None
 
     @property
     def last_episode(self) -> int:
@@ -80,6 +89,8 @@ class Run:
 
     def end(self) -> tuple[str, str]:
         """``(kind, text)``: why the run ended where it did (see the module docstring)."""
+        if self.cut_at_budget is not None:
+            return "budget", f"cut at the common budget of {self.cut_at_budget:,}"
         if self.budget is None:
             return "unknown", f"stopped at {self.last_episode:,} (budget not recorded)"
         if self.last_episode == self.budget:
@@ -131,7 +142,25 @@ class RunReport:
     budget: int | None
     end: str
     end_text: str
+    last_success: float = float("nan")
     crossings: list[Crossing] = field(default_factory=list)
+
+
+def cut_at(run: Run, budget: int) -> Run:
+    """The run as if it had been given ``budget`` episodes: its evaluations after that episode are dropped.
+
+    A run that got past ``budget`` counts as having run its budget; one that ended earlier keeps the reason it ended
+    there, now read against ``budget`` ("stopped at 4,600 of 7,000"), so that arms compare at one budget.
+
+    :param run: The run.
+    :param budget: The common budget in episodes.
+    """
+    rows = [row for row in run.rows if row["episode"] <= budget]
+    if not rows:
+        raise SystemExit(f"{run.source}: {run.arm} seed {run.seed} has no evaluation at or before --budget {budget:,}")
+    if run.last_episode >= budget:
+        return replace(run, rows=rows, budget=budget, cut_at_budget=budget)
+    return replace(run, rows=rows, budget=min(run.budget or budget, budget))
 
 
 def crossing(rows: list[dict[str, float]], threshold: float, evaluations: int) -> Crossing:
@@ -174,6 +203,7 @@ def report_run(run: Run, thresholds: tuple[float, ...], evaluations: int) -> Run
         run.budget,
         kind,
         text,
+        float(run.rows[-1]["success_rate"]),
         [crossing(run.rows, threshold, evaluations) for threshold in thresholds],
     )
 
@@ -338,15 +368,15 @@ def run_table(reports: list[RunReport], thresholds: tuple[float, ...], evaluatio
     for threshold in thresholds:
         heads += [f"first ≥ {_percent(threshold)}", f"stays ≥ {_percent(threshold)} from ({evaluations} evaluations)"]
     lines = [
-        "| env | arm | seed | last evaluated | " + " | ".join(heads) + " | ended |",
-        "|---|---|---|---|" + "---|" * len(heads) + "---|",
+        "| env | arm | seed | last evaluated | success there | " + " | ".join(heads) + " | ended |",
+        "|---|---|---|---|---|" + "---|" * len(heads) + "---|",
     ]
     for report in reports:
         cells = []
         for item in report.crossings:
             cells += [crossing_cell(item, "first"), crossing_cell(item, "stays")]
         lines.append(
-            f"| {report.env} | {report.arm} | {report.seed} | {report.last_episode:,} | "
+            f"| {report.env} | {report.arm} | {report.seed} | {report.last_episode:,} | {report.last_success:.2f} | "
             + " | ".join(cells)
             + f" | {report.end_text} |"
         )
@@ -409,14 +439,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--thresholds", type=float, nargs="+", default=[0.5, 0.8])
     parser.add_argument("--evaluations", type=int, default=3, help="evaluations in a row that make a crossing hold")
+    parser.add_argument(
+        "--budget",
+        type=int,
+        help="compare at this common budget: every run read up to this episode (runs that ended earlier say so)",
+    )
     parser.add_argument("--json", type=Path, help="also write the per-run and per-arm figures here")
     args = parser.parse_args(argv)
     if args.evaluations < 1 or not all(0.0 <= t <= 1.0 for t in args.thresholds):
         raise SystemExit("--evaluations must be >= 1 and every threshold in [0, 1]")
+    if args.budget is not None and args.budget < 1:
+        raise SystemExit(f"--budget must be a positive number of episodes, got {args.budget}")
     thresholds = tuple(args.thresholds)
     runs = collect(args.sources, {(s, a): n for s, a, n in args.relabel}, args.env, args.arms)
     if not runs:
         raise SystemExit("no runs left after --env / --arms")
+    if args.budget is not None:
+        runs = [cut_at(run, args.budget) for run in runs]
     reports = [report_run(run, thresholds, args.evaluations) for run in runs]
     print(run_table(reports, thresholds, args.evaluations))
     print(arm_table(reports, thresholds, args.evaluations))
@@ -424,6 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "evaluations": args.evaluations,
+            "budget": args.budget,
             "runs": [asdict(report) for report in reports],
             "arms": arm_summaries(reports),
         }

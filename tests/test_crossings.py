@@ -67,13 +67,13 @@ def test_tables_cells_and_medians(study: Path, capsys: pytest.CaptureFixture[str
     out = tmp_path / "crossings.json"
     assert crossings.main([str(study), "--json", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert "| Env-v0 | her | 0 | 2,000 | 600 | 1,200 | – | – | ran its budget of 2,000 |" in lines
+    assert "| Env-v0 | her | 0 | 2,000 | 0.45 | 600 | 1,200 | – | – | ran its budget of 2,000 |" in lines
     assert (
-        "| Env-v0 | cai-all | 0 | 1,000 | 400 | 400 | 1,000 | – (stopped at 1,000) | "
+        "| Env-v0 | cai-all | 0 | 1,000 | 0.85 | 400 | 400 | 1,000 | – (stopped at 1,000) | "
         "stopped at 1,000 of 2,000: eval.stop_at_success=0.8 |"
     ) in lines
     assert (
-        "| Env-v0 | cai-all | 1 | 1,000 | 800 | – (stopped at 1,000) | 1,000 | – (stopped at 1,000) | "
+        "| Env-v0 | cai-all | 1 | 1,000 | 0.90 | 800 | – (stopped at 1,000) | 1,000 | – (stopped at 1,000) | "
         "stopped at 1,000 of 2,000 |" in lines
     )
     # Medians of two seeds: cai-all 50 % first (400, 800) -> 600; stays (400, open from 800) -> at least 600.
@@ -128,3 +128,36 @@ def test_run_folders_named_by_sb3_cai_train(tmp_path: Path) -> None:
         ("OneDSlide-v0", "cai-prio", 0, "budget"),
         ("OneDSlide-v0", "prio-reg", 1, "budget"),
     ]
+
+
+def test_common_budget(study: Path, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    runs = {(run.arm, run.seed): run for run in crossings.collect([study])}
+    # her s0 cut at 800: its 50 % crossing at 600 fell back at 800, and the 1,200 hold lies past the budget.
+    her0 = crossings.report_run(crossings.cut_at(runs["her", 0], 800), (0.5,), 3)
+    assert (her0.last_episode, her0.last_success, her0.end, her0.end_text) == (
+        800,
+        0.3,
+        "budget",
+        "cut at the common budget of 800",
+    )
+    assert (her0.crossings[0].first, her0.crossings[0].status) == (600, "not_held")
+    # her s1 ended at 1,000 (stopped by hand): against a common budget of 1,600 it ended early, said so.
+    her1 = crossings.cut_at(runs["her", 1], 1_600)
+    assert her1.end() == ("stopped", "stopped at 1,000 of 1,600")
+    # A run that ended at success keeps that reason; one cut exactly at its last evaluation counts as cut.
+    assert crossings.cut_at(runs["cai-all", 0], 1_600).end()[0] == "stop_at_success"
+    assert crossings.cut_at(runs["cai-all", 1], 1_000).end() == ("budget", "cut at the common budget of 1,000")
+    # A budget shorter than a run's own counts against it even when the run ran its own to the end.
+    short = crossings.cut_at(crossings.read_source(write_run(tmp_path, "Env-v0_x_s0", [0.0] * 3, episodes=600))[0], 900)
+    assert short.end() == ("budget", "ran its budget of 600")
+    with pytest.raises(SystemExit, match="no evaluation at or before --budget 100"):
+        crossings.cut_at(runs["her", 0], 100)
+    out = tmp_path / "budget.json"
+    assert crossings.main([str(study), "--budget", "800", "--arms", "her", "--json", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "| Env-v0 | her | 1 | 800 | 0.30 | – | – | – | – | cut at the common budget of 800 |" in lines
+    # Medians at the budget: her s0 first at 600, s1 not by 800 (above 600, so the median is a lower bound).
+    assert "| Env-v0 | her | 0, 1 | ≥ 700 | ≥ 800 | ≥ 800 | ≥ 800 | – |" in lines
+    assert json.loads(out.read_text())["budget"] == 800
+    with pytest.raises(SystemExit, match="--budget must be a positive number"):
+        crossings.main([str(study), "--budget", "0"])
