@@ -132,6 +132,9 @@ class CAIModelTrainingCallback(BaseCallback):
     :param round_lag: with ``pipeline``, the finished episodes between the start of a round and the moment its weights
         and scores take effect (the agent waits there for the worker if it is not done); smaller than the schedule's
         ``train_every``. With 0 a pipelined run equals a synchronous one
+    :param worker_threads: with ``pipeline``, torch threads of the worker (1: one core; more where the machine has
+        cores the agent does not use): intra-op threads for its training, chunks side by side for its rescoring. Part of a run's settings: a run repeats itself with the
+        same value, and float results may differ between values
     :param seed: seed of a built scorer and trainer
     :param verbose: 1 prints one line per round
     """
@@ -151,12 +154,14 @@ class CAIModelTrainingCallback(BaseCallback):
         device: str | th.device | None = CAISettings.device,
         pipeline: bool = CAISettings.pipeline,
         round_lag: int = CAISettings.round_lag,
+        worker_threads: int = CAISettings.worker_threads,
         seed: int | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
         device = resolve_cai_device(device)
         check_setting(CAISettings, "round_lag", round_lag)
+        check_setting(CAISettings, "worker_threads", worker_threads)
         if scorer is not None and cai_model is None:
             cai_model = scorer.model  # type: ignore[assignment]
         if trainer is not None and cai_model is None:
@@ -206,7 +211,7 @@ class CAIModelTrainingCallback(BaseCallback):
         #: What :meth:`load` read for the companions (each takes its own entry).
         self.loaded_companion_state: dict[str, dict[str, Any]] = {}
         #: The main process's side of pipelined rounds (the worker and the round that has not taken effect yet).
-        self.pipelined = PipelinedRounds(self.round_lag)
+        self.pipelined = PipelinedRounds(self.round_lag, int(worker_threads))
 
     def register_state(self, name: str, provide: Callable[[], dict[str, Any]]) -> None:
         """Save a companion's state in this callback's file (:class:`CAIDiagnosticsCallback`'s window of labelled

@@ -238,6 +238,7 @@ def training_callback_kwargs(config: Config) -> dict[str, Any]:
         "device": cai["device"],
         "pipeline": cai["pipeline"],
         "round_lag": cai["round_lag"],
+        "worker_threads": cai["worker_threads"],
     }
 
 

@@ -204,6 +204,8 @@ class CAISettings:
         synchronous rounds) [CAIModelTrainingCallback]
     :param round_lag: with ``pipeline``, finished episodes from a round's start to its taking effect, below
         ``train_every`` [CAIModelTrainingCallback]
+    :param worker_threads: with ``pipeline``, torch threads of the round worker (1: one core)
+        [CAIModelTrainingCallback]
     """
 
     prioritization: str = setting("uniform", _one_of(*PRIORITIZATIONS))
@@ -245,6 +247,7 @@ class CAISettings:
     device: str = "auto"
     pipeline: bool = False
     round_lag: int = setting(90, _at_least(0))
+    worker_threads: int = setting(1, _at_least(1))
 
 
 @dataclass(frozen=True)

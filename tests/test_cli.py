@@ -177,7 +177,7 @@ REPLAY_DOC_NAMES = {"per": "PER", "ebp": "EBP"}
 
 
 #: ``cai`` keys added to sb3-cai after the runs of tests/data/preset_runs were saved, with their defaults.
-ADDED_SINCE_THE_RUNS = {"device": "auto", "pipeline": False, "round_lag": 90, "active_compile": False}
+ADDED_SINCE_THE_RUNS = {"device": "auto", "pipeline": False, "round_lag": 90, "active_compile": False, "worker_threads": 1}
 
 
 def model_round_settings(config: dict[str, Any]) -> tuple[Any, ...]:

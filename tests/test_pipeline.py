@@ -17,10 +17,13 @@ from helpers import TINY_RUN_OVERRIDES
 import envs  # noqa: F401  (registers OneDSlide-v0)
 from sb3_cai import training
 from sb3_cai.buffers import CAIHerReplayBuffer
+from sb3_cai.callbacks import CAIModelTrainingCallback
+from sb3_cai.components import training_callback_kwargs
 from sb3_cai.config import ConfigError, parse_overrides
 from sb3_cai.influence.buffer_data import gather_transitions, newest_episode_transition_indices, valid_transition_indices
 from sb3_cai.influence.model import CAIModel
-from sb3_cai.influence.pipeline import PendingRound, PipelinedRounds, ReplayMirror, RoundWorker, replay_delta
+from sb3_cai.influence.pipeline import PendingRound, PipelinedRounds, ReplayMirror, RoundResult, RoundWorker, replay_delta
+from sb3_cai.influence.scorer import CAIScorer
 from sb3_cai.influence.trainer import CAIModelTrainer, RoundSettings
 from sb3_cai.presets import make_config
 
@@ -237,6 +240,64 @@ def test_a_round_is_due_at_its_lag_and_a_second_one_waits_for_the_hand_over() ->
             rescore_newest=None,
             first_round=False,
         )
+
+
+def _worker_round(threads: int) -> tuple[RoundResult, int]:
+    """A first round (3 minibatches, full rescore) of a small model on a wrapped-around buffer, through the worker."""
+    buffer = _filled_buffer(3, 12)
+    th.manual_seed(0)
+    model = CAIModel(3, 2, 2, hidden_sizes=(16,))
+    trainer = CAIModelTrainer(model, batch_size=16, seed=5)
+    scorer = CAIScorer(model, spaces.Box(-1.0, 1.0, (2,), np.float32), n_actions=4, seed=6, chunk_size=8)
+    rounds = PipelinedRounds(round_lag=0, torch_threads=threads)
+    try:
+        rounds.start(
+            model,
+            trainer,
+            scorer,
+            buffer,
+            12,
+            n_batches=3,
+            recent_fraction=0.0,
+            recent_episodes=4,
+            settings=RoundSettings(),
+            rescore_newest=None,
+            first_round=True,
+        )
+        handed = rounds.hand_over(model, trainer, scorer, buffer)
+    finally:
+        rounds.close()
+    assert handed.pending.result is not None and trainer.n_updates == 3
+    assert np.isfinite(buffer.episode_scores().scores).all()  # every episode scored
+    return handed.pending.result, handed.n_rescored
+
+
+def test_the_worker_runs_with_worker_threads() -> None:
+    """``cai.worker_threads`` reaches the worker's torch: its round reports the threads it ran with. (Its training's
+    reductions split across the threads, so the weights differ from one thread's in the last bits: the BatchNorm
+    running mean already does here. That chunks scored side by side equal one thread's is a scorer test.)"""
+    one, n_one = _worker_round(1)
+    two, n_two = _worker_round(2)
+    assert (one.torch_threads, two.torch_threads) == (1, 2)
+    assert n_one == n_two > 0 and one.scores.shape == two.scores.shape
+    for key in one.model_state:
+        th.testing.assert_close(one.model_state[key], two.model_state[key], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(one.scores, two.scores, rtol=1e-3, atol=1e-5)
+    # A checkpoint of an earlier version has no thread count: its worker ran on one thread.
+    state = two.to_state()
+    assert RoundResult.from_state(state).torch_threads == 2
+    del state["torch_threads"]
+    assert RoundResult.from_state(state).torch_threads == 1
+
+
+def test_worker_threads_setting_reaches_the_callback() -> None:
+    config = _config(30, *PIPELINE, "cai.round_lag=3", "cai.worker_threads=2")
+    kwargs = training_callback_kwargs(config)
+    assert kwargs["worker_threads"] == 2
+    assert CAIModelTrainingCallback(**kwargs).pipelined.torch_threads == 2
+    assert CAIModelTrainingCallback().pipelined.torch_threads == 1
+    with pytest.raises(ConfigError, match=r"cai\.worker_threads=0"):
+        _config(30, *PIPELINE, "cai.round_lag=3", "cai.worker_threads=0")
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")

@@ -227,6 +227,7 @@ class RoundResult:
     :param rescored: the rescored episodes (``start_rows``, ``env_indices``, ``lengths``, ``episode_ids``); empty
         when nothing was rescored
     :param scores: their transition scores (float32), episode after episode
+    :param torch_threads: torch's intra-op threads the worker trained with
     """
 
     model_state: dict[str, th.Tensor]
@@ -239,6 +240,7 @@ class RoundResult:
     cpu_seconds: float
     rescored: dict[str, np.ndarray] = field(default_factory=dict)
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    torch_threads: int = 1
 
     @property
     def did_rescore(self) -> bool:
@@ -256,6 +258,7 @@ class RoundResult:
             "seconds": [self.train_seconds, self.rescore_seconds, self.cpu_seconds],
             "rescored": {name: th.from_numpy(np.ascontiguousarray(a)) for name, a in self.rescored.items()},
             "scores": th.from_numpy(np.ascontiguousarray(self.scores)),
+            "torch_threads": self.torch_threads,
         }
 
     @classmethod
@@ -273,6 +276,7 @@ class RoundResult:
             float(cpu_seconds),
             {name: tensor.numpy() for name, tensor in state["rescored"].items()},
             state["scores"].numpy(),
+            int(state.get("torch_threads", 1)),  # not in the checkpoints of earlier versions, which used one
         )
 
 
@@ -388,7 +392,8 @@ def run_round(request: RoundRequest, mirror: ReplayMirror) -> RoundResult:
             "episode_ids": table.episode_ids[first:],
         }
         rows, envs = episode_cells(rescored["start_rows"], rescored["env_indices"], rescored["lengths"], mirror.buffer_size)
-        scorer = CAIScorer(model, n_threads=1, **request.scorer_kwargs)
+        # Chunks side by side, one torch thread each: the same per-chunk arithmetic, so the same scores, as on one.
+        scorer = CAIScorer(model, n_threads=th.get_num_threads(), **request.scorer_kwargs)
         set_generator_state(scorer.rng, request.scorer_rng_state)
         scores = call_score_fn(scorer, mirror.observations["observation"][rows, envs], request.score_batch_size)
     rescore_seconds = time.perf_counter() - start
@@ -403,6 +408,7 @@ def run_round(request: RoundRequest, mirror: ReplayMirror) -> RoundResult:
         time.process_time() - cpu_start,
         rescored,
         scores,
+        th.get_num_threads(),
     )
 
 
@@ -432,7 +438,9 @@ class RoundWorker:
     The worker is a ``spawn``-ed process (safe with torch threads and CUDA); as with SB3's ``SubprocVecEnv``, a script
     that starts a run must guard its entry point with ``if __name__ == "__main__":``.
 
-    :param torch_threads: torch's intra-op threads in the worker (1: the worker takes one core)
+    :param torch_threads: torch's threads in the worker (1: the worker takes one core): intra-op threads for its
+        training, and chunks scored side by side for its rescoring (:class:`~sb3_cai.influence.scorer.CAIScorer`
+        ``n_threads``, whose scores do not depend on it).
     """
 
     def __init__(self, torch_threads: int = 1) -> None:
@@ -530,10 +538,12 @@ class PipelinedRounds:
     :meth:`hand_over` puts its weights, trainer state and scores into effect, waiting for the worker if it is not done.
 
     :param round_lag: finished episodes between the start of a round and its hand-over
+    :param torch_threads: torch's threads of the worker (:class:`RoundWorker`)
     """
 
-    def __init__(self, round_lag: int) -> None:
+    def __init__(self, round_lag: int, torch_threads: int = 1) -> None:
         self.round_lag = round_lag
+        self.torch_threads = torch_threads
         #: The round that started and has not taken effect yet (with its result once taken from the worker).
         self.pending: PendingRound | None = None
         self._worker: RoundWorker | None = None
@@ -541,7 +551,7 @@ class PipelinedRounds:
     def open(self) -> None:
         """Start the worker process unless it runs (at the start of ``learn()``, so that it is up by the first round)."""
         if self._worker is None:
-            self._worker = RoundWorker()
+            self._worker = RoundWorker(self.torch_threads)
 
     def close(self) -> None:
         """Take the result of a round in flight (it still takes effect when it is due) and stop the worker."""
