@@ -133,8 +133,8 @@ class CAIModelTrainingCallback(BaseCallback):
         and scores take effect (the agent waits there for the worker if it is not done); smaller than the schedule's
         ``train_every``. With 0 a pipelined run equals a synchronous one
     :param worker_threads: with ``pipeline``, torch threads of the worker (1: one core; more where the machine has
-        cores the agent does not use): intra-op threads for its training, chunks side by side for its rescoring. Part of a run's settings: a run repeats itself with the
-        same value, and float results may differ between values
+        cores the agent does not use): intra-op threads for its training, chunks side by side for its rescoring. A
+        run repeats itself with the same value; float results may differ between values
     :param seed: seed of a built scorer and trainer
     :param verbose: 1 prints one line per round
     """

@@ -33,6 +33,7 @@ import numpy as np
 import torch as th
 
 from sb3_cai.buffers import call_score_fn
+from sb3_cai.config import CAISettings
 from sb3_cai.episodes import EpisodeTable, episode_cells
 from sb3_cai.influence.model import CAIModel
 from sb3_cai.influence.scorer import CAIScorer
@@ -227,7 +228,7 @@ class RoundResult:
     :param rescored: the rescored episodes (``start_rows``, ``env_indices``, ``lengths``, ``episode_ids``); empty
         when nothing was rescored
     :param scores: their transition scores (float32), episode after episode
-    :param torch_threads: torch's intra-op threads the worker trained with
+    :param torch_threads: torch threads the worker ran the round with
     """
 
     model_state: dict[str, th.Tensor]
@@ -443,7 +444,7 @@ class RoundWorker:
         ``n_threads``, whose scores do not depend on it).
     """
 
-    def __init__(self, torch_threads: int = 1) -> None:
+    def __init__(self, torch_threads: int = CAISettings.worker_threads) -> None:
         context = mp.get_context("spawn")
         self._connection, child = context.Pipe()
         self._process = context.Process(target=_worker_main, args=(child, torch_threads), daemon=True, name="cai-rounds")
@@ -541,7 +542,7 @@ class PipelinedRounds:
     :param torch_threads: torch's threads of the worker (:class:`RoundWorker`)
     """
 
-    def __init__(self, round_lag: int, torch_threads: int = 1) -> None:
+    def __init__(self, round_lag: int, torch_threads: int = CAISettings.worker_threads) -> None:
         self.round_lag = round_lag
         self.torch_threads = torch_threads
         #: The round that started and has not taken effect yet (with its result once taken from the worker).
