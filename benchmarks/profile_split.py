@@ -16,7 +16,9 @@ threads are reported apart and left out.
 
 Small rounds (``cai.schedule``) keep the run short; the agent's side does not depend on the rounds' size, and the
 rounds' own cost is measured by ``bench_round_devices.py``. Sampled seconds are wall clock: run it on an idle
-machine, or read only the shares and ratios. ``--from-raw NAME=FILE ...`` splits existing raw files instead.
+machine, or read only the shares and ratios. Each run's wall clock per training episode (after the warm-up and 50
+more episodes, model rounds included) comes from its TensorBoard ``rollout/`` dumps. ``--from-raw NAME=FILE ...``
+splits existing raw files instead (with the runs of ``--out/runs/NAME`` where they exist).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from common import read_scalars
 from performance_report import load_average, machine
 
 #: ``(category, frame markers)``: a stack belongs to the first category one of whose markers is in one of its frames.
@@ -102,6 +105,26 @@ def split(raw: Path, rate: float) -> dict[str, Any]:
     }
 
 
+def seconds_per_episode(run_dir: Path, after_episode: int) -> float | None:
+    """Wall clock per training episode of a run from its TensorBoard ``rollout/`` dumps after ``after_episode``
+    (past the warm-up), model rounds included; ``None`` without two dumps there.
+
+    :param run_dir: The run's folder (``tb/`` inside).
+    :param after_episode: First finished episode of the window.
+    """
+    tag = "rollout/ep_len_mean"
+    steps = read_scalars(run_dir, (tag,), steps=True)[tag]
+    lengths = read_scalars(run_dir, (tag,))[tag]
+    if len(steps) < 2 or not len(lengths) or lengths[-1, 1] <= 0:
+        return None
+    episodes = steps[:, 1] / lengths[-1, 1]
+    window = steps[episodes >= after_episode]
+    if len(window) < 2:
+        return None
+    first, last = window[0], window[-1]
+    return float((last[0] - first[0]) / ((last[1] - first[1]) / lengths[-1, 1]))
+
+
 def compare(splits: dict[str, dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Every run's ``learn()`` and agent's side against the first run's ``learn()``.
 
@@ -123,6 +146,8 @@ def table(splits: dict[str, dict[str, Any]]) -> str:
         lines.append(f"| {category} | " + " | ".join(cells) + " |")
     ratios = compare(splits)
     lines.append("| `learn()` | " + " | ".join(f"{s['learn_s']:.1f} s" for s in splits.values()) + " |")
+    per_episode = [s.get("s_per_training_episode") for s in splits.values()]
+    lines.append("| s per training episode | " + " | ".join("–" if v is None else f"{v:.3f}" for v in per_episode) + " |")
     lines.append("| `learn()` vs the first | " + " | ".join(f"{r['learn_vs_first']:.2f}×" for r in ratios.values()) + " |")
     lines.append(
         "| agent's side (without model rounds) vs the first | "
@@ -159,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=500, help="per run, warm-up included")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each run")
+    parser.add_argument("--warmup", type=int, default=200, help="warm-up episodes, left out of the s per episode")
     parser.add_argument("--rate", type=int, default=50, help="py-spy samples per second")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
     parser.add_argument("--out", type=Path, default=Path("/tmp/profile_split"), help="raw files and run folders")
@@ -176,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         raws = {preset: record(preset, args, args.out) for preset in args.presets}
     splits = {name: split(path, args.rate) for name, path in raws.items()}
+    for name, entry in splits.items():  # recorded runs (or those of an earlier call with this --out)
+        entry["s_per_training_episode"] = seconds_per_episode(args.out / "runs" / name, args.warmup + 50)
     print(table(splits))
     if args.json is not None:
         payload = {

@@ -53,7 +53,7 @@ def test_split_seconds_shares_and_ratios(tmp_path: Path, capsys: pytest.CaptureF
     ratios = profile_split.compare({"her": her_split, "cai": cai_split})
     assert ratios["cai"] == {"learn_vs_first": pytest.approx(1.5), "agent_side_vs_first": pytest.approx(1.05)}
     out = tmp_path / "split.json"
-    assert profile_split.main(["--from-raw", f"her={her}", f"cai={cai}", "--json", str(out)]) == 0
+    assert profile_split.main(["--from-raw", f"her={her}", f"cai={cai}", "--out", str(tmp_path), "--json", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert "| model rounds | 0.0 s (0.0 %) | 3.6 s (30.0 %) |" in lines
     assert "| agent's side (without model rounds) vs the first | 1.00× | 1.05× |" in lines
@@ -67,3 +67,18 @@ def test_bad_input(tmp_path: Path) -> None:
         profile_split.split(bad, 50)
     with pytest.raises(SystemExit, match="NAME=FILE"):
         profile_split.main(["--from-raw", "no-equals-sign"])
+
+
+def test_seconds_per_training_episode(tmp_path: Path) -> None:
+    """From SB3's ``rollout/`` dumps (timesteps, wall time): episodes of 50 steps, 0.5 s each after the warm-up."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run_dir = tmp_path / "runs" / "her"
+    writer = SummaryWriter(str(run_dir / "tb" / "DDPG_1"))
+    for episode in range(0, 500, 4):
+        wall = 100.0 + (0.1 * episode if episode <= 200 else 20.0 + 0.5 * (episode - 200))  # warm-up is faster
+        writer.add_scalar("rollout/ep_len_mean", 50.0, global_step=50 * episode, walltime=wall)
+    writer.close()
+    assert profile_split.seconds_per_episode(run_dir, 250) == pytest.approx(0.5)
+    assert profile_split.seconds_per_episode(run_dir, 10_000) is None  # no dumps in the window
+    assert profile_split.seconds_per_episode(tmp_path / "missing", 250) is None
