@@ -16,8 +16,8 @@ threads are reported apart and left out.
 
 Small rounds (``cai.schedule``) keep the run short; the agent's side does not depend on the rounds' size, and the
 rounds' own cost is measured by ``bench_round_devices.py``. Sampled seconds are wall clock: run it on an idle
-machine, or read only the shares and ratios. Each run's wall clock per training episode (after the warm-up and 50
-more episodes, model rounds included) comes from its TensorBoard ``rollout/`` dumps. ``--from-raw NAME=FILE ...``
+machine, or read only the shares and ratios. Each run's wall clock per training episode (from 50 episodes after its
+warm-up on, model rounds included) comes from its TensorBoard ``rollout/`` dumps. ``--from-raw NAME=FILE ...``
 splits existing raw files instead (with the runs of ``--out/runs/NAME`` where they exist).
 """
 
@@ -32,8 +32,9 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import yaml
 from common import read_scalars
-from performance_report import load_average, machine
+from performance_report import machine
 
 #: ``(category, frame markers)``: a stack belongs to the first category one of whose markers is in one of its frames.
 #: Order matters: a model round runs inside a callback inside ``learn()``, the bonus inside replay sampling inside
@@ -105,24 +106,29 @@ def split(raw: Path, rate: float) -> dict[str, Any]:
     }
 
 
-def seconds_per_episode(run_dir: Path, after_episode: int) -> float | None:
-    """Wall clock per training episode of a run from its TensorBoard ``rollout/`` dumps after ``after_episode``
-    (past the warm-up), model rounds included; ``None`` without two dumps there.
+def seconds_per_episode(run_dir: Path, after: int = 50) -> float | None:
+    """Wall clock per training episode of a run from its TensorBoard ``rollout/`` dumps, from ``after`` episodes past
+    its warm-up (``agent.warmup_episodes`` of its ``config.yaml``) on, model rounds included; ``None`` without a
+    ``config.yaml`` or without two dumps there.
 
-    :param run_dir: The run's folder (``tb/`` inside).
-    :param after_episode: First finished episode of the window.
+    :param run_dir: The run's folder (``config.yaml`` and ``tb/`` inside).
+    :param after: Episodes past the warm-up before the window starts.
     """
+    config_path = run_dir / "config.yaml"
+    if not config_path.is_file():
+        return None
+    warmup = int((yaml.safe_load(config_path.read_text()) or {}).get("agent", {}).get("warmup_episodes", 0))
     tag = "rollout/ep_len_mean"
     steps = read_scalars(run_dir, (tag,), steps=True)[tag]
     lengths = read_scalars(run_dir, (tag,))[tag]
     if len(steps) < 2 or not len(lengths) or lengths[-1, 1] <= 0:
         return None
-    episodes = steps[:, 1] / lengths[-1, 1]
-    window = steps[episodes >= after_episode]
+    episode_steps = lengths[-1, 1]
+    window = steps[steps[:, 1] / episode_steps >= warmup + after]
     if len(window) < 2:
         return None
     first, last = window[0], window[-1]
-    return float((last[0] - first[0]) / ((last[1] - first[1]) / lengths[-1, 1]))
+    return float((last[0] - first[0]) / ((last[1] - first[1]) / episode_steps))
 
 
 def compare(splits: dict[str, dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -184,7 +190,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=500, help="per run, warm-up included")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each run")
-    parser.add_argument("--warmup", type=int, default=200, help="warm-up episodes, left out of the s per episode")
     parser.add_argument("--rate", type=int, default=50, help="py-spy samples per second")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
     parser.add_argument("--out", type=Path, default=Path("/tmp/profile_split"), help="raw files and run folders")
@@ -203,13 +208,12 @@ def main(argv: list[str] | None = None) -> int:
         raws = {preset: record(preset, args, args.out) for preset in args.presets}
     splits = {name: split(path, args.rate) for name, path in raws.items()}
     for name, entry in splits.items():  # recorded runs (or those of an earlier call with this --out)
-        entry["s_per_training_episode"] = seconds_per_episode(args.out / "runs" / name, args.warmup + 50)
+        entry["s_per_training_episode"] = seconds_per_episode(args.out / "runs" / name)
     print(table(splits))
     if args.json is not None:
         payload = {
             "command": " ".join(sys.argv),
             "machine": machine(),
-            "load_average_at_end": load_average(),
             "rate": args.rate,
             "runs": splits,
             "ratios": compare(splits),

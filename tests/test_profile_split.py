@@ -79,6 +79,7 @@ def test_seconds_per_training_episode(tmp_path: Path) -> None:
         wall = 100.0 + (0.1 * episode if episode <= 200 else 20.0 + 0.5 * (episode - 200))  # warm-up is faster
         writer.add_scalar("rollout/ep_len_mean", 50.0, global_step=50 * episode, walltime=wall)
     writer.close()
-    assert profile_split.seconds_per_episode(run_dir, 250) == pytest.approx(0.5)
-    assert profile_split.seconds_per_episode(run_dir, 10_000) is None  # no dumps in the window
-    assert profile_split.seconds_per_episode(tmp_path / "missing", 250) is None
+    (run_dir / "config.yaml").write_text("agent:\n  warmup_episodes: 200\n")
+    assert profile_split.seconds_per_episode(run_dir) == pytest.approx(0.5)  # from episode 250 on
+    assert profile_split.seconds_per_episode(run_dir, after=10_000) is None  # no dumps in the window
+    assert profile_split.seconds_per_episode(tmp_path / "missing") is None
