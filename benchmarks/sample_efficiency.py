@@ -10,7 +10,9 @@ in pieces left there — into
 and writes ``OUT/<ENV>_summary.json`` / ``.md``: episodes to reach 50 % and 80 % success per seed and preset (or the
 success at the budget), the episode from which success stays there for three evaluations in a row, which runs stopped
 before the budget and why (``eval.stop_at_success``, or unfinished), the CAI/HER ratio, and the wall-clock split
-(model training and rescoring seconds from the ``cai/`` TensorBoard tags; the rest is the agent and the env).
+(model training and rescoring seconds from the ``cai/`` TensorBoard tags; the rest is the agent and the env). A run
+without event files (``results/`` keeps none) keeps those figures from the folder's earlier summary as long as it has
+not trained further, so that a committed study can be summarized again.
 
 Example (two cores, three seeds each of two presets, 3,000 episodes)::
 
@@ -656,6 +658,50 @@ def cai_diagnostics(run_dir: Path) -> dict[str, float | None]:
     return out
 
 
+#: Per-seed figures that only a run's TensorBoard events give (:func:`time_split`, :func:`cai_diagnostics`).
+TENSORBOARD_KEYS = (
+    "model_train_s",
+    "rescore_s",
+    "agent_and_env_s",
+    *(key for _, key, _ in DIAGNOSTIC_TAGS),
+)
+
+
+def earlier_tensorboard_figures(summary_json: Path) -> dict[tuple[str, int], dict[str, Any]]:
+    """The per-seed entries of an earlier summary, to keep what only TensorBoard events gave once they are gone.
+
+    ``results/`` keeps no event files, so summarizing committed runs again would turn their model-training time and
+    online diagnostics into "unknown"; :func:`summarize` takes them from here instead, for a run whose last evaluated
+    episode is still the one the earlier summary saw (a run trained further has new figures nobody has read).
+
+    :param summary_json: ``<ENV>_summary.json`` of the folder (missing or unreadable: none).
+    :return: (arm, seed) -> that seed's earlier entry.
+    """
+    try:
+        earlier = json.loads(summary_json.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {
+        (arm, int(seed)): entry
+        for arm, arm_entry in (earlier.get("presets") or {}).items()
+        for seed, entry in (arm_entry.get("seeds") or {}).items()
+    }
+
+
+def _keep_earlier_figures(figures: dict[str, Any], earlier: dict[str, Any] | None, run_dir: Path) -> None:
+    """Fill the TensorBoard figures of a run without event files from its earlier entry (see
+    :func:`earlier_tensorboard_figures`), and say so in ``tensorboard_figures``."""
+    if earlier is None or any((run_dir / "tb").glob("*")):
+        return
+    if earlier.get("episodes_trained") != figures["episodes_trained"]:
+        return
+    kept = [key for key in TENSORBOARD_KEYS if figures.get(key) is None and earlier.get(key) is not None]
+    for key in kept:
+        figures[key] = earlier[key]
+    if kept:
+        figures["tensorboard_figures"] = "from the earlier summary (the run's event files are not kept)"
+
+
 class NoEvaluationsError(ValueError):
     """None of the runs to summarize has an evaluation yet."""
 
@@ -740,6 +786,7 @@ def summarize(
             for seed, rows in per_seed.items():
                 for row in rows:
                     writer.writerow([preset, seed, int(row["episode"]), row["success_rate"]])
+    earlier = earlier_tensorboard_figures(out / f"{env_name}_summary.json")
     summary: dict[str, Any] = {"env": env_id, "presets": {}}
     for preset in presets:
         entry: dict[str, Any] = {"seeds": {}}
@@ -757,6 +804,7 @@ def summarize(
                 **time_split(run_dir(preset, seed)),
                 **cai_diagnostics(run_dir(preset, seed)),
             }
+            _keep_earlier_figures(entry["seeds"][seed], earlier.get((preset, seed)), run_dir(preset, seed))
         for key in ("episodes_to_50", "episodes_to_80", "episodes_to_stay_50", "episodes_to_stay_80"):
             values = [s[key] for s in entry["seeds"].values()]
             entry[f"median_{key}"] = float(np.median(values)) if values and all(v is not None for v in values) else None

@@ -343,3 +343,32 @@ def test_compare_summarizes_arms_of_another_study_first_without_running_them(tmp
         bench.main([*command, "--compare", str(replay), "her-ebp"])
     with pytest.raises(SystemExit, match="no run of arm 'her-per' on OneDSlide-v0"):
         bench.main([*command, "--compare", str(main_study), "her-per"])
+
+
+def test_summarizing_again_keeps_what_only_the_event_files_gave(tmp_path: Path) -> None:
+    bench = load_benchmark("sample_efficiency")
+    runs, out = tmp_path / "runs", tmp_path
+    _hand_made_run(runs, "OneDSlide-v0_cai-prio_s0", {10: 0.2, 20: 0.6})
+    _hand_made_run(runs, "OneDSlide-v0_cai-prio_s1", {10: 0.3, 20: 0.4})
+    first = bench.summarize("OneDSlide-v0", ["cai-prio"], [0, 1], runs, out)
+    assert all(first["presets"]["cai-prio"]["seeds"][seed]["model_train_s"] is None for seed in (0, 1))
+    # as if the first summary had read event files that are gone now
+    path = out / "OneDSlide-v0_summary.json"
+    saved = json.loads(path.read_text())
+    for seed, train_s in (("0", 12.5), ("1", 7.0)):
+        saved["presets"]["cai-prio"]["seeds"][seed].update(model_train_s=train_s, rescore_s=1.5, online_roc_auc=0.9)
+    path.write_text(json.dumps(saved))
+    # seed 1 trained further since: its earlier figures belong to a shorter run and are not taken
+    with (runs / "OneDSlide-v0_cai-prio_s1" / "results.csv").open("a") as results:
+        results.write("30,1500,0.7,-10.0,3.0\n")
+    again = bench.summarize("OneDSlide-v0", ["cai-prio"], [0, 1], runs, out)
+    seed0, seed1 = again["presets"]["cai-prio"]["seeds"][0], again["presets"]["cai-prio"]["seeds"][1]
+    assert (seed0["model_train_s"], seed0["rescore_s"], seed0["online_roc_auc"]) == (12.5, 1.5, 0.9)
+    assert seed0["tensorboard_figures"].startswith("from the earlier summary")
+    assert again["presets"]["cai-prio"]["mean_online_roc_auc"] == 0.9  # the arm's figures follow the seed's
+    assert (seed1["model_train_s"], seed1["online_roc_auc"]) == (None, None) and "tensorboard_figures" not in seed1
+    # a run that has event files again reads them, never the earlier summary
+    (runs / "OneDSlide-v0_cai-prio_s0" / "tb").mkdir()
+    (runs / "OneDSlide-v0_cai-prio_s0" / "tb" / "events.out.tfevents.0").write_bytes(b"")
+    third = bench.summarize("OneDSlide-v0", ["cai-prio"], [0, 1], runs, out)
+    assert third["presets"]["cai-prio"]["seeds"][0]["online_roc_auc"] is None
