@@ -13,6 +13,10 @@ and rescores the buffer (K = 32 sampled actions per state). This script times, o
   rescored transitions per episode (newest 1,000 episodes every 100 episodes, a full rescore every 1,000): change
   them with ``--minibatches-per-episode`` and ``--transitions-per-episode``.
 
+``--precision`` and ``--fused-adam`` are the trainer's ``precision`` and ``fused`` (``cai.model_precision``,
+``cai.model_fused_adam``): ``--precision auto`` trains under bfloat16 autocast where the device has it natively (AVX-512
+BF16 or AMX CPUs, recent GPUs) and in float32 elsewhere; the report says what each device used.
+
 With the agent's own seconds per episode (``--agent-seconds``, default 0.7: the agent process of a pipelined
 ``cai-all-es`` run on 2 cores, docs/performance.md) it prints the pipelined run's bound ``max(agent, round)`` per
 episode on each device: the pipeline hides the smaller of the two.
@@ -64,7 +68,9 @@ def measure(device_name: str, args: argparse.Namespace) -> dict[str, float]:
     delta_goal = (0.01 * rng.normal(size=(n, args.target_dim))).astype(np.float32)
     th.manual_seed(0)
     model = CAIModel(args.obs_dim, args.action_dim, args.target_dim, hidden_sizes=tuple(args.hidden), target_scale=50.0)
-    trainer = CAIModelTrainer(model, batch_size=args.batch_size, device=device, seed=0)
+    trainer = CAIModelTrainer(
+        model, batch_size=args.batch_size, device=device, seed=0, precision=args.precision, fused=args.fused_adam
+    )
     fit = synchronized(lambda: trainer.fit(obs, actions, delta_goal, args.batches), device)
     train = median_time(fit, args.repeats, warmup=1)
     model.eval()
@@ -76,6 +82,8 @@ def measure(device_name: str, args: argparse.Namespace) -> dict[str, float]:
     round_s = args.minibatches_per_episode * ms_per_minibatch / 1e3
     round_s += args.transitions_per_episode * us_per_transition / 1e6
     return {
+        "precision": trainer.precision,
+        "fused_adam": trainer.fused,
         "ms_per_minibatch": ms_per_minibatch,
         "us_per_transition": us_per_transition,
         "round_s_per_episode": round_s,
@@ -98,6 +106,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--target-dim", type=int, default=3)
     parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256, 256])
     parser.add_argument("--batch-size", type=int, default=500)
+    parser.add_argument(
+        "--precision", default="float32", choices=["float32", "bfloat16", "auto"], help="the trainer's (cai.model_precision)"
+    )
+    parser.add_argument("--fused-adam", action="store_true", help="Adam's fused implementation (cai.model_fused_adam)")
     parser.add_argument("--n-actions", type=int, default=32, help="K of the scorer")
     parser.add_argument("--transitions", type=int, default=100_000, help="transitions the minibatches are drawn from")
     parser.add_argument("--batches", type=int, default=200, help="minibatches per timed block")
@@ -123,7 +135,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results = {name: measure(name, args) for name in devices}
     for name, figures in results.items():
         print(
-            f"{name:5s} {figures['ms_per_minibatch']:7.3f} ms per minibatch of {args.batch_size}  "
+            f"{name:5s} {figures['precision']:8s} {figures['ms_per_minibatch']:7.3f} ms per minibatch of {args.batch_size}  "
             f"{figures['us_per_transition']:7.2f} µs per rescored transition  "
             f"round work {figures['round_s_per_episode']:.3f} s per episode  "
             f"pipelined ≥ {figures['pipelined_bound_s_per_episode']:.3f}, synchronous "

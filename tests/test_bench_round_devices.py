@@ -21,3 +21,14 @@ def test_round_devices_smoke_figures_agree_with_each_other(tmp_path: Path) -> No
         assert figures["round_s_per_episode"] == pytest.approx(round_s)
         assert figures["pipelined_bound_s_per_episode"] == pytest.approx(max(0.5, round_s))
         assert figures["synchronous_s_per_episode"] == pytest.approx(0.5 + round_s)
+
+
+def test_round_devices_reports_the_precision_each_device_trained_in() -> None:
+    bench = load_benchmark("bench_round_devices")
+    from sb3_cai.influence.trainer import resolve_precision
+
+    report = bench.main(["--smoke", "--devices", "cpu", "--precision", "auto", "--fused-adam"])
+    cpu = report["devices"]["cpu"]
+    # "auto" is bfloat16 only where the CPU has it natively: the report says which one this machine used
+    assert cpu["precision"] == resolve_precision("auto", "cpu") and cpu["fused_adam"] is True
+    assert bench.main(["--smoke", "--devices", "cpu"])["devices"]["cpu"]["precision"] == "float32"
