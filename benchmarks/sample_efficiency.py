@@ -611,6 +611,11 @@ def _task_code(ray: Any, ref: Any, name: str) -> int:
     return code
 
 
+def has_event_files(run_dir: Path) -> bool:
+    """Whether the run folder still has TensorBoard events (``results/`` keeps none)."""
+    return any((run_dir / "tb").glob("*"))
+
+
 def time_split(run_dir: Path) -> dict[str, float | None]:
     """Seconds spent in CAI model training and rescoring (sums of the ``cai/`` TensorBoard scalars) and in total.
 
@@ -621,7 +626,7 @@ def time_split(run_dir: Path) -> dict[str, float | None]:
     """
     rows = read_results(run_dir)
     total_s = rows[-1]["wall_time_s"] if rows else float("nan")
-    if not any((run_dir / "tb").glob("*")):
+    if not has_event_files(run_dir):
         return {"model_train_s": None, "rescore_s": None, "total_s": total_s, "agent_and_env_s": None}
     scalars = read_scalars(run_dir, ("cai/train_seconds", "cai/rescore_seconds"))
     model_train_s = float(scalars["cai/train_seconds"][:, 1].sum())
@@ -691,7 +696,7 @@ def earlier_tensorboard_figures(summary_json: Path) -> dict[tuple[str, int], dic
 def _keep_earlier_figures(figures: dict[str, Any], earlier: dict[str, Any] | None, run_dir: Path) -> None:
     """Fill the TensorBoard figures of a run without event files from its earlier entry (see
     :func:`earlier_tensorboard_figures`), and say so in ``tensorboard_figures``."""
-    if earlier is None or any((run_dir / "tb").glob("*")):
+    if earlier is None or has_event_files(run_dir):
         return
     if earlier.get("episodes_trained") != figures["episodes_trained"]:
         return
